@@ -1,8 +1,11 @@
-# One command vocabulary: make run | test | test-slow | lint | bench. CI calls `make test`.
+# One command vocabulary: make run | test | test-slow | lint | bench. CI (.ci/run) calls `make lint` and `make test`.
 SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTHON ?= python3
+# What `make run` needs (the project's dependencies) apart from the dev/test extras of
+# `make test` / `make lint`; each install runs again only when pyproject.toml changes.
+RUN_STAMP := $(VENV)/.installed-run
 STAMP := $(VENV)/.installed-dev
 BENCH_STAMP := $(VENV)/.installed-bench
 # npm packages of the independent MCAP reader (tests/node): @mcap/core, fzstd, ajv, ...
@@ -10,10 +13,21 @@ NODE_STAMP := tests/node/node_modules/.installed
 
 .PHONY: run test test-slow lint format bench clean
 
-$(STAMP): pyproject.toml
-	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -e '.[dev]'
+$(PY):
+	@echo "make: creating the virtual environment $(VENV) ($(PYTHON) -m venv)"
+	$(PYTHON) -m venv $(VENV)
+
+$(RUN_STAMP): pyproject.toml | $(PY)
+	@echo "make: installing fapl and what it needs to run into $(VENV) (the first time: about"
+	@echo "      2 minutes, most of it torch; again only when pyproject.toml changes) ..."
+	$(PY) -m pip install -e .
 	@touch $@
+
+# The dev/test extras include everything `make run` needs, so its stamp is touched too.
+$(STAMP): pyproject.toml | $(PY)
+	@echo "make: installing fapl with the dev/test extras into $(VENV) (the first time: a few minutes) ..."
+	$(PY) -m pip install -e '.[dev]'
+	@touch $@ $(RUN_STAMP)
 
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install -q -e '.[dev,bench]'
@@ -24,7 +38,7 @@ $(NODE_STAMP): tests/node/package.json tests/node/package-lock.json
 	@touch $@
 
 # The main job on the embedded defaults: SQLite file + local MCAP store under runs/, then serve.
-run: $(STAMP)
+run: $(RUN_STAMP)
 	$(VENV)/bin/fapl run --dir runs
 
 # The whole default suite (slow learning tests excluded: see test-slow).

@@ -9,11 +9,15 @@ One command that leaves a newcomer with a working service to look at and label:
 3. if no pair is registered yet, simulates a few short episodes of the paper's scenario
    with two robot behaviours (ORCA and a straight-line walker), cuts them into segments of
    35 steps (the paper's segment length), writes them to the store and registers pairs of
-   them as queries, marking "collision vs clean" pairs as gold;
-4. writes an animation of one episode (``<dir>/demo/episode.gif``);
+   them as queries, marking "collision vs clean" pairs as gold (the first run on a machine
+   also compiles the simulator's kernels, cached for later runs);
+4. if it is not there yet, writes an animation of one episode
+   (``<dir>/run-demo/episode.gif``: a name of its own, so that it never replaces what
+   ``fapl demo --out <dir>/demo`` wrote);
 5. starts ``fapl serve`` on those defaults.
 
-Every step is idempotent: running it again reuses the database, the store and the pairs.
+Every step is idempotent: running it again reuses the database, the store, the pairs and
+the animation, and only serves.
 """
 
 from __future__ import annotations
@@ -21,10 +25,16 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import shutil
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 SEGMENT_LENGTH = 35  # the paper's segment length (about 9 s at dt = 0.25 s)
 DEMO_POLICIES = ("orca", "straight")
+# Where `fapl run` writes its own animation, apart from `fapl demo --out <dir>/demo`.
+RUN_DEMO_DIR = "run-demo"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -54,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _simulate(policy_name: str, humans: int, episode: int, seed: int):
-    """One fapl-preset episode under a named envsim policy; returns its step records."""
+    """One fapl-preset episode under a named envsim policy; returns (step records, outcome)."""
     import numpy as np
 
     from envsim.env import CrowdEnv
@@ -69,14 +79,26 @@ def _simulate(policy_name: str, humans: int, episode: int, seed: int):
         state = env.full_state()
         batch_obs = {k: v[None] for k, v in obs.items()}
         action = np.asarray(policy(batch_obs, state.as_batch()))[0]
-        obs, _, terminated, truncated, _ = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action)
         records.append(env.step_record)
         if terminated or truncated:
-            return records
+            return records, info["outcome"]
 
 
-def seed_demo_pairs(db, store, *, actor_id: int, humans: int, episodes: int, seed: int) -> int:
-    """Simulate, store and register demo segments and pairs; returns the pairs registered."""
+def seed_demo_pairs(
+    db,
+    store,
+    *,
+    actor_id: int,
+    humans: int,
+    episodes: int,
+    seed: int,
+    progress: Callable[[str], None] | None = None,
+) -> int:
+    """Simulate, store and register demo segments and pairs; returns the pairs registered.
+
+    ``progress``, when given, is called with one line per simulated episode.
+    """
     from datetime import UTC, datetime
 
     from server.registry import QuerySpec, SegmentSpec, register_queries, register_segments
@@ -86,7 +108,13 @@ def seed_demo_pairs(db, store, *, actor_id: int, humans: int, episodes: int, see
     for name in DEMO_POLICIES:
         segs = []
         for ep in range(episodes):
-            records = _simulate(name, humans, ep, seed)
+            started = time.perf_counter()
+            records, outcome = _simulate(name, humans, ep, seed)
+            if progress is not None:
+                progress(
+                    f"{name} robot, episode {ep + 1}/{episodes}: {len(records)} steps, "
+                    f"{outcome} ({time.perf_counter() - started:.1f} s)"
+                )
             for start in range(0, len(records) - SEGMENT_LENGTH + 1, SEGMENT_LENGTH):
                 segs.append(
                     Segment.build(
@@ -140,9 +168,29 @@ def seed_demo_pairs(db, store, *, actor_id: int, humans: int, episodes: int, see
     return len(queries)
 
 
-def _run(args: argparse.Namespace) -> int:
-    import sys
+def _as_typed(path: Path) -> str:
+    """``path`` relative to the working directory when it is under it."""
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
 
+
+def fapl_command() -> str:
+    """How the user can type the ``fapl`` that is running: ``fapl`` when that is the one
+    on PATH, else its path (e.g. ``.venv/bin/fapl`` when the venv is not activated)."""
+    here = Path(sys.executable).parent / "fapl"
+    on_path = shutil.which("fapl")
+    if not here.exists() or (on_path and Path(on_path).resolve() == here.resolve()):
+        return "fapl"
+    return _as_typed(here)
+
+
+def _say(message: str) -> None:
+    print(f"fapl run: {message}", flush=True)
+
+
+def _run(args: argparse.Namespace) -> int:
     from sqlalchemy import func, select
 
     from fapl.cli import main as fapl_main
@@ -155,14 +203,20 @@ def _run(args: argparse.Namespace) -> int:
     if args.humans < 0 or args.episodes < 1:
         print("fapl run: --humans must be >= 0 and --episodes >= 1", file=sys.stderr)
         return 2
+    fapl = fapl_command()
     root: Path = args.dir
     root.mkdir(parents=True, exist_ok=True)
-    db_url = f"sqlite:///{(root / 'fapl.sqlite3').resolve()}"
+    db_path = root / "fapl.sqlite3"
+    # Relative when --dir is, so that the commands printed below can be pasted as they are.
+    db_url = f"sqlite:///{db_path if not db_path.is_absolute() else db_path.resolve()}"
     store_dir = root / "store"
     store_dir.mkdir(exist_ok=True)
+    token_file = root / "admin-token"
     db = Database(db_url)
     try:
-        upgrade(db)
+        _say(f"migrating the database {db_path} ...")
+        revision = upgrade(db)
+        _say(f"database at schema revision {revision}")
         with db.read() as session:
             admin = session.scalars(
                 select(Rater).where(Rater.role == "admin").order_by(Rater.id)
@@ -172,15 +226,20 @@ def _run(args: argparse.Namespace) -> int:
             with db.write() as session:
                 admin, token = create_rater(session, "admin", "admin", via="cli")
                 admin_id = admin.id
-            token_file = root / "admin-token"
             token_file.write_text(token + "\n")
             os.chmod(token_file, 0o600)
-            print(f"created admin account 'admin'; its token (shown once): {token}")
-            print(f"  (also in {token_file}; add raters with `fapl raters add NAME --db {db_url}`)")
+            _say(f"created the admin account 'admin'; its token (shown once): {token}")
+            _say(f"  (also in {token_file}, readable only by you)")
         else:
             admin_id = admin.id
+            _say(f"admin account exists (its token is in {token_file})")
         if not n_queries:
-            print(f"simulating demo episodes ({args.humans} humans) and registering pairs ...")
+            n_episodes = args.episodes * len(DEMO_POLICIES)
+            _say(
+                f"simulating {n_episodes} demo episodes ({args.humans} humans) for pairs to "
+                "label; the first run on this machine also compiles the simulator (~20 s) ..."
+            )
+            started = time.perf_counter()
             store = SegmentStore(store_dir)
             n = seed_demo_pairs(
                 db,
@@ -189,27 +248,38 @@ def _run(args: argparse.Namespace) -> int:
                 humans=args.humans,
                 episodes=args.episodes,
                 seed=args.seed,
+                progress=lambda line: _say("  " + line),
             )
-            print(f"registered {n} pairs of {SEGMENT_LENGTH}-step segments in {store_dir}")
+            _say(
+                f"registered {n} pairs of {SEGMENT_LENGTH}-step segments in {store_dir} "
+                f"({time.perf_counter() - started:.0f} s)"
+            )
         else:
-            print(f"{n_queries} pairs already registered in {db_url}")
+            _say(f"{n_queries} pairs already registered in {db_path}")
     finally:
         db.dispose()
-    fapl_main(
-        [
-            "demo",
-            "--out",
-            str(root / "demo"),
-            "--humans",
-            str(args.humans),
-            "--seed",
-            str(args.seed),
-        ]
-    )
+    demo_dir = root / RUN_DEMO_DIR
+    if (demo_dir / "episode.gif").exists():
+        _say(f"animation of a demo episode: {demo_dir / 'episode.gif'} (from an earlier run)")
+    else:
+        _say(f"rendering an animation of one demo episode to {demo_dir} ...")
+        demo = ["demo", "--out", str(demo_dir), "--humans", str(args.humans)]
+        status = fapl_main(demo + ["--seed", str(args.seed)])
+        if status:
+            return status
+    # Migrated above: serve need not check again.
     serve = ["serve", "--db", db_url, "--store", str(store_dir), "--host", args.host]
-    serve += ["--api-port", str(args.api_port)]
+    serve += ["--api-port", str(args.api_port), "--no-upgrade"]
+    if fapl != "fapl":
+        activate = _as_typed(Path(sys.executable).parent / "activate")
+        _say(f"the fapl command is {fapl}; `source {activate}` puts it on PATH")
+    _say(f"add raters with: {fapl} raters add NAME --role rater --db {db_url}")
     if args.no_serve:
-        print("ready; serve with: fapl " + " ".join(serve))
+        _say(f"ready; serve with: {fapl} " + " ".join(serve))
         return 0
-    print(f"API docs: http://{args.host}:{args.api_port}/docs (token in {root / 'admin-token'})")
+    port = "PORT" if args.api_port == 0 else args.api_port
+    _say(
+        f"serving; open http://{args.host}:{port}/ (API docs at /docs, the admin token "
+        f"in {token_file}); Ctrl-C stops"
+    )
     return fapl_main(serve)

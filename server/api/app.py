@@ -14,7 +14,7 @@ from datetime import datetime
 
 from fastapi import FastAPI
 
-from server.api import admin, operator, rater, trainer
+from server.api import admin, home, operator, rater, trainer
 from server.api.deps import API_PREFIX, AppContext, StrictQueryRoute
 from server.api.errors import install_error_handlers
 from server.api.middleware import BodySizeLimit
@@ -89,6 +89,7 @@ def create_app(
                 raise
             continue
         app.include_router(extra.router, prefix=API_PREFIX)
+    app.include_router(home.router)  # GET /: where the docs and the token are
 
     @app.get("/healthz", tags=["health"], include_in_schema=True)
     async def healthz() -> dict[str, str]:

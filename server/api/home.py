@@ -1,0 +1,123 @@
+"""``GET /``: what a person finds at the service's address.
+
+A short page that says where the interactive docs are, where the admin token comes from and
+which three calls label a pair: HTML for browsers, JSON for clients that ask for it, plain
+text otherwise (``curl http://127.0.0.1:8000/``). The browser UI will take this route over.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+
+from fastapi import APIRouter, Request, Response
+
+from server.api.deps import API_PREFIX, StrictQueryRoute
+
+router = APIRouter(route_class=StrictQueryRoute)
+
+TITLE = "fapl labelling service"
+TOKEN = (
+    "Every /api/v1 route needs the header 'Authorization: Bearer <token>'. "
+    "`fapl run` (make run) creates the admin account on its first start, prints its token "
+    "and keeps it in <dir>/admin-token (runs/admin-token for make run). More accounts: "
+    "`fapl raters add NAME --role rater|operator|admin --db URL`, with the service's database."
+)
+# (method, path, what it does): labelling a pair over the API.
+LABEL_CALLS = (
+    ("POST", f"{API_PREFIX}/pairs/next", "lease a pair: query_id, display_order, segments A, B"),
+    ("GET", f"{API_PREFIX}/segments/{{id}}/records", "a segment's steps to replay (NDJSON)"),
+    (
+        "POST",
+        f"{API_PREFIX}/judgements",
+        'judge it: {"query_id", "label": [1,0] | [0,1] | [0.5,0.5] (A, B in database '
+        'order), "display_order", "time_to_decide_ms"}',
+    ),
+)
+# Media types this route answers in; on a tie in the client's Accept header the first wins.
+_MEDIA_TYPES = ("text/plain", "text/html", "application/json")
+
+
+def _links(root: str) -> dict[str, str]:
+    return {
+        "docs": f"{root}/docs",
+        "openapi": f"{root}/openapi.json",
+        "health": f"{root}/healthz",
+    }
+
+
+def _as_json(root: str) -> str:
+    calls = [{"method": m, "path": root + p, "what": w} for m, p, w in LABEL_CALLS]
+    return json.dumps({"service": TITLE, **_links(root), "token": TOKEN, "label": calls})
+
+
+def _as_text(root: str) -> str:
+    links = _links(root)
+    lines = [
+        TITLE,
+        "",
+        f"Interactive API docs: {links['docs']} (schema: {links['openapi']})",
+        "",
+        TOKEN,
+        "",
+        "Label a pair:",
+        *(f"  {m:<4} {root + p:<40} {w}" for m, p, w in LABEL_CALLS),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _as_html(root: str) -> str:
+    e = html.escape
+    links = _links(root)
+    rows = "".join(
+        f"<tr><td>{m}</td><td><code>{e(root + p)}</code></td><td>{e(w)}</td></tr>"
+        for m, p, w in LABEL_CALLS
+    )
+    return (
+        f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{TITLE}</title>'
+        f"</head><body><h1>{TITLE}</h1>"
+        f'<p>Interactive API docs: <a href="{e(links["docs"])}">{e(links["docs"])}</a> '
+        f'(schema: <a href="{e(links["openapi"])}">{e(links["openapi"])}</a>)</p>'
+        f"<p>{e(TOKEN)}</p><h2>Label a pair</h2><table>{rows}</table></body></html>\n"
+    )
+
+
+def _quality(accept: str, media_type: str) -> tuple[float, int]:
+    """(q, specificity) of ``media_type`` under ``accept``: the q of the most specific range
+    that matches it (``text/plain;q=0, */*`` refuses text/plain), (0, -1) if none does."""
+    kind = media_type.split("/")[0]
+    best = (-1, 0.0)
+    for part in accept.split(","):
+        rng, *params = (x.strip() for x in part.split(";"))
+        specificity = {media_type: 2, f"{kind}/*": 1, "*/*": 0}.get(rng.lower())
+        if specificity is None:
+            continue
+        q = 1.0
+        for param in params:
+            name, _, value = param.partition("=")
+            if name.strip().lower() == "q":
+                try:
+                    q = float(value)
+                except ValueError:
+                    q = 0.0
+        best = max(best, (specificity, q))
+    return best[1], best[0]
+
+
+def choose_media_type(accept: str | None) -> str:
+    """The media type to answer an ``Accept`` header with (text/plain when it says nothing
+    this route offers)."""
+    if not accept:
+        return _MEDIA_TYPES[0]
+    scores = [(_quality(accept, t), -i, t) for i, t in enumerate(_MEDIA_TYPES)]
+    (q, _), _, best = max(scores)
+    return best if q > 0 else _MEDIA_TYPES[0]
+
+
+@router.get("/", include_in_schema=False)
+async def home(request: Request) -> Response:
+    """Where the docs and the token are, and how to label (see the module docstring)."""
+    root = request.scope.get("root_path", "").rstrip("/")
+    media_type = choose_media_type(request.headers.get("accept"))
+    body = {"text/html": _as_html, "application/json": _as_json}.get(media_type, _as_text)(root)
+    return Response(body, media_type=media_type, headers={"Vary": "Accept"})
