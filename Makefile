@@ -38,8 +38,9 @@ $(NODE_STAMP): tests/node/package.json tests/node/package-lock.json
 	@touch $@
 
 # The main job on the embedded defaults: SQLite file + local MCAP store under runs/, then serve.
+# More flags of `fapl run` in ARGS, e.g. make run ARGS='--api-port 8001'.
 run: $(RUN_STAMP)
-	$(VENV)/bin/fapl run --dir runs
+	$(VENV)/bin/fapl run --dir runs $(ARGS)
 
 # The whole default suite (slow learning tests excluded: see test-slow).
 test: $(STAMP) $(NODE_STAMP)
