@@ -9,8 +9,8 @@ One command that leaves a newcomer with a working service to look at and label:
 3. if no pair is registered yet, simulates a few short episodes of the paper's scenario
    with two robot behaviours (ORCA and a straight-line walker), cuts them into segments of
    35 steps (the paper's segment length), writes them to the store and registers pairs of
-   them as queries, marking "collision vs clean" pairs as gold (the first run on a machine
-   also compiles the simulator's kernels, cached for later runs);
+   them as queries, marking "collision vs clean" pairs as gold (the first run in a checkout
+   also compiles the simulator's kernels, cached in its ``__pycache__`` for later runs);
 4. if it is not there yet, writes an animation of one episode
    (``<dir>/run-demo/episode.gif``: a name of its own, so that it never replaces what
    ``fapl demo --out <dir>/demo`` wrote);
@@ -113,7 +113,7 @@ def seed_demo_pairs(
             if progress is not None:
                 progress(
                     f"{name} robot, episode {ep + 1}/{episodes}: {len(records)} steps, "
-                    f"{outcome} ({time.perf_counter() - started:.1f} s)"
+                    f"{outcome} ({time.perf_counter() - started:.2f} s)"
                 )
             for start in range(0, len(records) - SEGMENT_LENGTH + 1, SEGMENT_LENGTH):
                 segs.append(
@@ -237,7 +237,7 @@ def _run(args: argparse.Namespace) -> int:
             n_episodes = args.episodes * len(DEMO_POLICIES)
             _say(
                 f"simulating {n_episodes} demo episodes ({args.humans} humans) for pairs to "
-                "label; the first run on this machine also compiles the simulator (~20 s) ..."
+                "label (the first run in a checkout also compiles the simulator, ~20 s) ..."
             )
             started = time.perf_counter()
             store = SegmentStore(store_dir)

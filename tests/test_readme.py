@@ -165,6 +165,12 @@ def test_every_section_with_commands_is_run_or_says_why_not():
     assert sections == set(RUN_SECTIONS) | set(PARSE_ONLY), sections
 
 
+def test_the_section_the_service_page_points_at_exists():
+    from server.api.home import WALKTHROUGH_SECTION
+
+    assert WALKTHROUGH_SECTION in dict(_sections(README)), WALKTHROUGH_SECTION
+
+
 # -- running them -----------------------------------------------------------------------------
 
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import html
 import json
+import re
+import textwrap
 
 from fastapi import APIRouter, Request, Response
 
@@ -34,41 +36,48 @@ LABEL_CALLS = (
         'order), "display_order", "time_to_decide_ms"}',
     ),
 )
+WALKTHROUGH_SECTION = "Label a pair (HTTP API)"
+WALKTHROUGH = f"The README's section '{WALKTHROUGH_SECTION}' walks through them with curl."
 # Media types this route answers in; on a tie in the client's Accept header the first wins.
 _MEDIA_TYPES = ("text/plain", "text/html", "application/json")
 
 
-def _links(root: str) -> dict[str, str]:
+def _links(base: str) -> dict[str, str]:
     return {
-        "docs": f"{root}/docs",
-        "openapi": f"{root}/openapi.json",
-        "health": f"{root}/healthz",
+        "docs": f"{base}/docs",
+        "openapi": f"{base}/openapi.json",
+        "health": f"{base}/healthz",
     }
 
 
-def _as_json(root: str) -> str:
+# Links are absolute (base: the URL the client used, with any root path) so that the plain
+# text can be copied into a browser or a curl command; paths stay paths.
+def _as_json(base: str, root: str) -> str:
     calls = [{"method": m, "path": root + p, "what": w} for m, p, w in LABEL_CALLS]
-    return json.dumps({"service": TITLE, **_links(root), "token": TOKEN, "label": calls})
+    return json.dumps({"service": TITLE, **_links(base), "token": TOKEN, "label": calls})
 
 
-def _as_text(root: str) -> str:
-    links = _links(root)
+def _as_text(base: str, root: str) -> str:
+    links = _links(base)
     lines = [
         TITLE,
         "",
         f"Interactive API docs: {links['docs']} (schema: {links['openapi']})",
         "",
-        TOKEN,
+        *textwrap.wrap(TOKEN, 88),
         "",
         "Label a pair:",
-        *(f"  {m:<4} {root + p:<40} {w}" for m, p, w in LABEL_CALLS),
+        *(f"  {m:<4} {root + p:<36} {w}" for m, p, w in LABEL_CALLS),
+        WALKTHROUGH,
     ]
     return "\n".join(lines) + "\n"
 
 
-def _as_html(root: str) -> str:
-    e = html.escape
-    links = _links(root)
+def _as_html(base: str, root: str) -> str:
+    def e(text: str) -> str:  # escaped, `code` spans as <code>
+        return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(text))
+
+    links = _links(base)
     rows = "".join(
         f"<tr><td>{m}</td><td><code>{e(root + p)}</code></td><td>{e(w)}</td></tr>"
         for m, p, w in LABEL_CALLS
@@ -78,7 +87,8 @@ def _as_html(root: str) -> str:
         f"</head><body><h1>{TITLE}</h1>"
         f'<p>Interactive API docs: <a href="{e(links["docs"])}">{e(links["docs"])}</a> '
         f'(schema: <a href="{e(links["openapi"])}">{e(links["openapi"])}</a>)</p>'
-        f"<p>{e(TOKEN)}</p><h2>Label a pair</h2><table>{rows}</table></body></html>\n"
+        f"<p>{e(TOKEN)}</p><h2>Label a pair</h2><table>{rows}</table>"
+        f"<p>{e(WALKTHROUGH)}</p></body></html>\n"
     )
 
 
@@ -118,6 +128,8 @@ def choose_media_type(accept: str | None) -> str:
 async def home(request: Request) -> Response:
     """Where the docs and the token are, and how to label (see the module docstring)."""
     root = request.scope.get("root_path", "").rstrip("/")
+    base = str(request.base_url).rstrip("/")
     media_type = choose_media_type(request.headers.get("accept"))
-    body = {"text/html": _as_html, "application/json": _as_json}.get(media_type, _as_text)(root)
+    render = {"text/html": _as_html, "application/json": _as_json}.get(media_type, _as_text)
+    body = render(base, root)
     return Response(body, media_type=media_type, headers={"Vary": "Accept"})

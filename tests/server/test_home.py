@@ -47,7 +47,8 @@ def test_a_browser_gets_a_page_that_links_the_docs(client):
     assert r.status_code == 200
     assert r.headers["content-type"].startswith("text/html")
     assert r.headers["vary"] == "Accept"
-    assert '<a href="/docs">' in r.text and "admin-token" in r.text
+    assert '<a href="http://testserver/docs">' in r.text and "admin-token" in r.text
+    assert "<code>fapl run</code>" in r.text
     assert client.get("/docs").status_code == 200  # the link leads somewhere
 
 
@@ -55,7 +56,11 @@ def test_curl_gets_plain_text_naming_the_docs_token_and_labelling_calls(client):
     r = client.get("/", headers={"Accept": "*/*"})
     assert r.status_code == 200
     assert r.headers["content-type"].startswith("text/plain")
-    assert "/docs" in r.text and "runs/admin-token" in r.text and "fapl raters add" in r.text
+    assert (
+        "http://testserver/docs" in r.text
+        and "runs/admin-token" in r.text
+        and "fapl raters add" in r.text
+    )
     for method, path, _ in LABEL_CALLS:
         assert f"{method} " in r.text and path in r.text
 
@@ -64,7 +69,8 @@ def test_a_json_client_gets_the_same_as_json(client):
     r = client.get("/", headers={"Accept": "application/json"})
     assert r.status_code == 200
     body = json.loads(r.text)
-    assert body["docs"] == "/docs" and body["openapi"] == "/openapi.json"
+    assert body["docs"] == "http://testserver/docs"
+    assert body["openapi"] == "http://testserver/openapi.json"
     assert [(c["method"], c["path"]) for c in body["label"]] == [(m, p) for m, p, _ in LABEL_CALLS]
     assert client.get(body["openapi"]).status_code == 200
 
