@@ -296,11 +296,8 @@ def test_the_readme_runs_as_written(tmp_path):
     assert (tmp_path / "runs" / "demo" / "episode.gif").stat().st_size > 0
     report = json.loads((tmp_path / "runs" / "orca5.json").read_text())
     assert len(report["episodes"]) == 2
-    # `fapl demo --out runs/demo` and `fapl run`'s own animation do not overwrite each other.
-    assert (tmp_path / "runs" / "run-demo" / "episode.gif").read_bytes() == run_demo
-    with fapl_run(tmp_path) as base_url:  # a second start: reuses everything, serves
-        assert subprocess.run(["curl", "-sf", base_url + "/healthz"]).returncode == 0
-    assert (tmp_path / "runs" / "demo" / "episode.gif").stat().st_size > 0
+    # `fapl demo --out runs/demo` leaves `fapl run`'s own animation alone (and a second
+    # `fapl run` leaves runs/demo alone: tests/test_run.py).
     assert (tmp_path / "runs" / "run-demo" / "episode.gif").read_bytes() == run_demo
 
 
