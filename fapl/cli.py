@@ -8,12 +8,18 @@ stays fast.
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 
-# The packages whose cli.register() adds subcommands, in the order --help lists them.
-COMMAND_MODULES = ("fapl.run", "envsim.cli", "trainer.cli", "server.cli")
+import envsim.cli
+import fapl.run
+import server.cli
+import trainer.cli
+
+# The modules whose register() adds subcommands, in the order --help lists them: plain
+# imports, so that a renamed or broken module fails here loudly instead of silently losing
+# its commands.
+COMMAND_MODULES = (fapl.run, envsim.cli, trainer.cli, server.cli)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,13 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:  # a real missing dependency, not a package without commands
-                raise
-            continue
+    for module in COMMAND_MODULES:
         module.register(subparsers)
     return parser
 

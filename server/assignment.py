@@ -41,7 +41,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
@@ -71,6 +70,7 @@ from sqlalchemy.sql.elements import ColumnElement
 from server.db.engine import Prepared, WriteConnection
 from server.db.models import Assignment, Judgement, Query, Rater, Segment, UTCDateTime
 from server.errors import Conflict, InvalidInput, NotFound
+from server.judgements import JudgementRecord
 
 # Arbitrary constant naming the "judgement ids commit in order" advisory lock (PostgreSQL).
 JUDGEMENT_ORDER_LOCK = 0x66AB_0001
@@ -144,21 +144,10 @@ class Lease:
 
 
 @dataclass(frozen=True)
-class StoredJudgement:
-    """A judgement as stored (``preference`` = P(A ≻ B), DB order)."""
-
-    id: int
-    query_id: int
-    preference: float
-    display_order: str
-    created_at: datetime
-
-
-@dataclass(frozen=True)
 class Submitted:
     """The stored judgement, and whether this call created it (False: an identical repeat)."""
 
-    judgement: StoredJudgement
+    judgement: JudgementRecord
     created: bool
 
 
@@ -326,12 +315,17 @@ _SUBMIT_STATE = Prepared(
     select(
         Query.status,
         Query.required_judgements,
+        Query.segment_a_id,
+        Query.segment_b_id,
+        Query.is_gold,
+        Query.run_id,
         Assignment.display_order.label("a_order"),
         Assignment.state.label("a_state"),
         Assignment.expires_at.label("a_expires"),
         Judgement.id.label("j_id"),
         Judgement.preference.label("j_preference"),
         Judgement.display_order.label("j_order"),
+        Judgement.time_to_decide_ms.label("j_ms"),
         Judgement.created_at.label("j_created"),
     )
     .select_from(Query)
@@ -656,7 +650,9 @@ def submit(
                 f"{st.j_preference}, display order {st.j_order}); it cannot be changed to "
                 f"preference {preference}, display order {display_order}"
             )
-        stored = StoredJudgement(st.j_id, query_id, st.j_preference, st.j_order, st.j_created)
+        stored = _record(
+            st, st.j_id, rater_id, query_id, st.j_preference, st.j_order, st.j_ms, st.j_created
+        )
         return Submitted(stored, created=False)
 
     if st.status != "open":
@@ -694,8 +690,36 @@ def submit(
         judgement_id = _INSERT_JUDGEMENT.scalar(conn, values)
         _COMPLETE.rows(conn, params)
         _CLOSE_IF_FULL.rows(conn, params)
-    stored = StoredJudgement(judgement_id, query_id, preference, display_order, now)
+    stored = _record(
+        st, judgement_id, rater_id, query_id, preference, display_order, time_to_decide_ms, now
+    )
     return Submitted(stored, created=True)
+
+
+def _record(
+    st,
+    judgement_id: int,
+    rater_id: int,
+    query_id: int,
+    preference: float,
+    order: str,
+    ms: int,
+    created_at: datetime,
+) -> JudgementRecord:
+    """The judgement as stored; ``st`` is the submit state row (the query's facts)."""
+    return JudgementRecord(
+        id=judgement_id,
+        query_id=query_id,
+        rater_id=rater_id,
+        segment_a=st.segment_a_id,
+        segment_b=st.segment_b_id,
+        preference=preference,
+        display_order=order,
+        time_to_decide_ms=ms,
+        is_gold=st.is_gold,
+        run_id=st.run_id,
+        created_at=created_at,
+    )
 
 
 def progress(session: Conn, rater_id: int, *, now: datetime) -> Progress:
@@ -708,16 +732,3 @@ def progress(session: Conn, rater_id: int, *, now: datetime) -> Progress:
         available=_N_AVAILABLE.scalar(conn, params),
         current=_live_lease(conn, rater_id, now),
     )
-
-
-def count_by_query(session: Session, query_ids: Sequence[int]) -> dict[int, int]:
-    """Judgement counts for the given queries (0 for none)."""
-    conn = session.connection()
-    rows = conn.execute(
-        select(Judgement.query_id, func.count(Judgement.id))
-        .where(Judgement.query_id.in_(list(query_ids)))
-        .group_by(Judgement.query_id)
-    ).all()
-    counts = dict.fromkeys(query_ids, 0)
-    counts.update({qid: n for qid, n in rows})
-    return counts

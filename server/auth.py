@@ -200,6 +200,19 @@ def audit(
     )
 
 
+def audit_entries(session: Session, after: int, limit: int) -> list[AuditLog]:
+    """Audit log rows with id > ``after``, oldest first, at most ``limit``."""
+    stmt = select(AuditLog).where(AuditLog.id > after).order_by(AuditLog.id).limit(limit)
+    return list(session.scalars(stmt))
+
+
+def rater_names(session: Session, ids: list[int]) -> dict[int, str]:
+    """Rater id -> name for the given ids (unknown ids are left out)."""
+    if not ids:
+        return {}
+    return dict(session.execute(select(Rater.id, Rater.name).where(Rater.id.in_(ids))).all())
+
+
 def create_rater(
     session: Session,
     name: str,

@@ -1,7 +1,7 @@
-"""Commands of the labelling service: ``fapl serve``, ``fapl db``, ``fapl raters`` (and
-``fapl export`` when :mod:`server.export` provides it).
+"""Commands of the labelling service: ``fapl serve``, ``fapl db``, ``fapl raters`` and
+``fapl export``.
 
-Heavy imports (uvicorn, FastAPI, SQLAlchemy) happen inside the handlers so that
+Heavy imports (uvicorn, FastAPI, SQLAlchemy, pyarrow) happen inside the handlers so that
 ``fapl --help`` stays fast.
 """
 
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import importlib
 import json
 import sys
 from collections.abc import Callable
@@ -69,14 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     Settings.add_arguments(dis, DB_ONLY)
     dis.set_defaults(handler=_raters_disable)
 
-    try:
-        export = importlib.import_module("server.export")
-    except ModuleNotFoundError as exc:
-        if exc.name != "server.export":
-            raise
-    else:
-        if hasattr(export, "add_export_command"):
-            export.add_export_command(subparsers)
+    _add_export_command(subparsers)
 
 
 def _reports_errors(handler: Callable[[argparse.Namespace], int]) -> Callable:
@@ -276,4 +268,72 @@ def _raters_disable(args: argparse.Namespace) -> int:
     finally:
         db.dispose()
     print(f"disabled {name!r} (id {rid}); their token no longer works")
+    return 0
+
+
+def _add_export_command(subparsers: argparse._SubParsersAction) -> None:
+    from server.export.pseudonyms import PSEUDONYM_SALT_ENV
+    from server.export.tables import FORMATS
+
+    p = subparsers.add_parser(
+        "export",
+        help="export the preference dataset (JSONL or Parquet)",
+        description="Write every judgement with both segments' arrays, a per-pair aggregate "
+        "and metadata.json to a directory (schema: docs/export.md). Preference = P(A > B): "
+        "1.0 = (1,0), 0.0 = (0,1), 0.5 = tie.",
+    )
+    p.add_argument("--format", choices=FORMATS, default="parquet", help="(default: parquet)")
+    p.add_argument(
+        "--out", required=True, metavar="DIR", help="directory to write; created, must be empty"
+    )
+    p.add_argument("--force", action="store_true", help="write into a non-empty --out directory")
+    p.add_argument(
+        "--pseudonym-salt",
+        metavar="SECRET",
+        default=None,
+        help="deployment secret (>= 16 characters) that makes rater pseudonyms stable across "
+        f"exports [env {PSEUDONYM_SALT_ENV}; default: a random salt per export]",
+    )
+    p.add_argument(
+        "--batch-size", type=int, default=500, help="judgements read and written per batch"
+    )
+    Settings.add_arguments(p, ("db_url", "store_dir"))
+    p.set_defaults(handler=_export_command)
+
+
+def _export_command(args: argparse.Namespace) -> int:
+    from server.db import Database, check_schema
+    from server.errors import DomainError
+    from server.export.dataset import export_dataset
+    from server.export.pseudonyms import PSEUDONYM_SALT_ENV, salt_from_env
+    from server.store.store import SegmentStore
+
+    try:
+        settings = Settings.from_args(args)
+        if args.pseudonym_salt is not None:
+            salt = salt_from_env({PSEUDONYM_SALT_ENV: args.pseudonym_salt})
+        else:
+            salt = salt_from_env()
+        store = SegmentStore(settings.store_dir)
+        db = Database(settings.db_url)
+        try:
+            check_schema(db)
+            summary = export_dataset(
+                db,
+                store.read,
+                args.out,
+                args.format,
+                salt=salt,
+                overwrite=args.force,
+                batch_size=args.batch_size,
+            )
+        finally:
+            db.dispose()
+    except (DomainError, ValueError, FileNotFoundError) as exc:
+        print(f"fapl: error: {exc}", file=sys.stderr)
+        return 1
+    print(
+        f"exported {summary.n_judgements} judgements of {summary.n_pairs} pairs "
+        f"(judgement ids <= {summary.as_of_judgement_id}) to {summary.out_dir}"
+    )
     return 0

@@ -36,6 +36,18 @@ class InvalidInput(DomainError):
     code = "invalid_input"
 
 
+class BadRequest(DomainError):
+    """The request body cannot be read as JSON (not UTF-8, not JSON, numbers too large...)."""
+
+    code = "bad_request"
+
+
+class UnsupportedMediaType(DomainError):
+    """The request body is not sent as JSON (missing or other Content-Type)."""
+
+    code = "unsupported_media_type"
+
+
 class Unauthenticated(DomainError):
     """No token, an unknown token, or the token of a disabled rater."""
 

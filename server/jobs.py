@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from server.auth import audit
 from server.db.models import RUN_STATUSES, Query, Run
 from server.errors import Conflict, InvalidInput, NotFound
+from server.json_fields import check_json_object
 
 FINAL = ("done", "failed", "cancelled")
 # Transitions a worker may report with update_status().
@@ -31,6 +32,7 @@ def create_job(
     kind = kind.strip()
     if not kind:
         raise InvalidInput("job kind is empty: expected a name such as 'fapl'")
+    check_json_object(config, "config")
     run = Run(kind=kind, config=config, status="queued", created_by=actor_id, created_at=now)
     session.add(run)
     session.flush()

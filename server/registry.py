@@ -1,4 +1,5 @@
-"""What the trainer registers and reads: segments, queries, the judgement cursor, run status.
+"""What the trainer registers and reads: segments, queries, query and run status (the
+judgement cursor is :mod:`server.judgements`).
 
 Bulk registrations are all-or-nothing (one transaction) and safe to retry: a segment that is
 already registered with identical metadata, or a query whose ``key`` is already registered
@@ -19,6 +20,7 @@ from sqlalchemy.orm import Session
 from server.auth import audit
 from server.db.models import PREFERENCES, SEGMENT_SOURCES, Judgement, Query, Run, Segment
 from server.errors import Conflict, InvalidInput, NotFound
+from server.json_fields import check_json_object
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,8 @@ def register_segments(
             raise InvalidInput(
                 f"segments[{i}].source {spec.source!r}: expected one of {', '.join(SEGMENT_SOURCES)}"
             )
+        if spec.stats is not None:
+            check_json_object(spec.stats, f"segments[{i}].stats")
         if spec.id in seen and seen[spec.id] != spec:
             raise InvalidInput(f"segments[{i}]: id {spec.id!r} appears twice with different data")
         seen[spec.id] = spec
@@ -195,51 +199,37 @@ def cancel_query(session: Session, query_id: int, *, actor_id: int, now: datetim
 
 
 @dataclass(frozen=True)
-class JudgementRow:
-    """A judgement as the trainer reads it (preference = P(A ≻ B), DB order)."""
+class QueryState:
+    """A query and its judgement count (computed)."""
 
     id: int
-    query_id: int
-    rater_id: int
     segment_a: str
     segment_b: str
-    preference: float
-    display_order: str
-    time_to_decide_ms: int
+    priority: float
+    required_judgements: int
+    status: str
     is_gold: bool
     run_id: int | None
-    created_at: datetime
+    judgements: int
 
 
-def judgements_after(
-    session: Session, after: int, limit: int, run_id: int | None = None
-) -> list[JudgementRow]:
-    """Judgements with id > ``after``, oldest first, at most ``limit``."""
-    stmt = (
-        select(Judgement, Query)
-        .join(Query, Query.id == Judgement.query_id)
-        .where(Judgement.id > after)
-        .order_by(Judgement.id)
-        .limit(limit)
+def query_state(session: Session, query_id: int) -> QueryState:
+    """One query's registration, status and judgement count; NotFound if unknown."""
+    q = session.scalar(select(Query).where(Query.id == query_id))
+    if q is None:
+        raise NotFound(f"query {query_id} does not exist")
+    judged = session.scalar(select(func.count(Judgement.id)).where(Judgement.query_id == q.id))
+    return QueryState(
+        id=q.id,
+        segment_a=q.segment_a_id,
+        segment_b=q.segment_b_id,
+        priority=q.priority,
+        required_judgements=q.required_judgements,
+        status=q.status,
+        is_gold=q.is_gold,
+        run_id=q.run_id,
+        judgements=judged or 0,
     )
-    if run_id is not None:
-        stmt = stmt.where(Query.run_id == run_id)
-    return [
-        JudgementRow(
-            id=j.id,
-            query_id=j.query_id,
-            rater_id=j.rater_id,
-            segment_a=q.segment_a_id,
-            segment_b=q.segment_b_id,
-            preference=j.preference,
-            display_order=j.display_order,
-            time_to_decide_ms=j.time_to_decide_ms,
-            is_gold=q.is_gold,
-            run_id=q.run_id,
-            created_at=j.created_at,
-        )
-        for j, q in session.execute(stmt)
-    ]
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,10 @@ def _optional_str(value: str) -> str | None:
     return value or None
 
 
+def _optional_path(value: str) -> Path | None:
+    return Path(value) if value else None
+
+
 @dataclass(frozen=True)
 class Settings:
     """Everything the service needs to run; validated on construction."""
@@ -96,6 +100,14 @@ class Settings:
         help="SQLite PRAGMA synchronous: FULL (each acknowledged write is on disk) or NORMAL "
         "(faster; survives a process crash, not a power cut)",
         parse=str,
+    )
+    export_tmp_dir: Path | None = _setting(
+        None,
+        env="FAPL_EXPORT_TMP_DIR",
+        flag="--export-tmp-dir",
+        help="directory where Parquet exports are written before they are sent; cleaned on "
+        "start (default: fapl-export in the system's temporary directory)",
+        parse=_optional_path,
     )
     public_url: str | None = _setting(
         None,

@@ -1,21 +1,18 @@
-"""Routes for admins: rater accounts and invite tokens, and the audit log."""
+"""Routes for admins: rater accounts and invite tokens, and the audit log. The write routes
+build their answer inside their write job (:mod:`server.api.respond`)."""
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Path, Query
-from sqlalchemy import select
+from fastapi import APIRouter, Response
 
 from server import auth
-from server.api import convert, schemas
-from server.api.deps import AdminUser, Ctx, StrictQueryRoute
+from server.api import convert, respond, schemas
+from server.api.deps import AdminUser, Ctx, Cursor, PathId, StrictRoute, limit_param
 from server.api.errors import ERROR_RESPONSES
-from server.db.models import AuditLog
 
-router = APIRouter(tags=["admin"], responses=ERROR_RESPONSES, route_class=StrictQueryRoute)
+router = APIRouter(tags=["admin"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
-RaterId = Annotated[int, Path(ge=1, le=schemas.INT32_MAX)]
+RaterId = PathId
 
 
 def invite_text(token: str) -> str:
@@ -34,21 +31,21 @@ def invite_url(public_url: str | None, token: str) -> str | None:
     status_code=201,
     responses={409: {"model": schemas.ErrorBody}},
 )
-def create_rater(body: schemas.RaterIn, user: AdminUser, ctx: Ctx):
+def create_rater(body: schemas.RaterIn, user: AdminUser, ctx: Ctx) -> Response:
     """Create an account; the answer holds its token, which is not stored and not shown again."""
-    now = ctx.clock()
+    now, public_url = ctx.clock(), ctx.settings.public_url
 
-    def create(session):
+    def write(session) -> Response:
         rater, token = auth.create_rater(session, body.name, body.role, actor_id=user.id, now=now)
-        return convert.rater(rater), token
+        created = schemas.RaterCreated(
+            rater=convert.rater(rater),
+            token=token,
+            invite=invite_text(token),
+            invite_url=invite_url(public_url, token),
+        )
+        return respond.encode(created, 201)
 
-    out, token = ctx.db.run_write(create)
-    return schemas.RaterCreated(
-        rater=out,
-        token=token,
-        invite=invite_text(token),
-        invite_url=invite_url(ctx.settings.public_url, token),
-    )
+    return ctx.db.run_write(write)
 
 
 @router.get("/raters", response_model=list[schemas.RaterOut])
@@ -62,14 +59,15 @@ def list_raters(user: AdminUser, ctx: Ctx):
     response_model=schemas.RaterOut,
     responses={404: {"model": schemas.ErrorBody}, 409: {"model": schemas.ErrorBody}},
 )
-def disable_rater(rater_id: RaterId, user: AdminUser, ctx: Ctx):
+def disable_rater(rater_id: RaterId, user: AdminUser, ctx: Ctx) -> Response:
     """Disable an account: its token stops working immediately."""
     now = ctx.clock()
-    out = ctx.db.run_write(
-        lambda session: convert.rater(
-            auth.disable_rater(session, rater_id, actor_id=user.id, now=now)
-        )
-    )
+
+    def write(session) -> Response:
+        rater = auth.disable_rater(session, rater_id, actor_id=user.id, now=now)
+        return respond.encode(convert.rater(rater))
+
+    out = ctx.db.run_write(write)
     ctx.principals.forget(rater_id)  # after the commit: no request authenticates them again
     return out
 
@@ -78,15 +76,10 @@ def disable_rater(rater_id: RaterId, user: AdminUser, ctx: Ctx):
 def audit_log(
     user: AdminUser,
     ctx: Ctx,
-    after: Annotated[int, Query(ge=0, le=schemas.INT32_MAX)] = 0,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    after: Cursor = 0,
+    limit: limit_param(1000) = 100,
 ):
     """Audit entries with id > ``after``, oldest first."""
     with ctx.db.read() as session:
-        rows = list(
-            session.scalars(
-                select(AuditLog).where(AuditLog.id > after).order_by(AuditLog.id).limit(limit)
-            )
-        )
-        entries = [convert.audit_entry(e) for e in rows]
+        entries = [convert.audit_entry(e) for e in auth.audit_entries(session, after, limit)]
     return schemas.AuditPage(entries=entries, next_cursor=entries[-1].id if entries else after)

@@ -6,26 +6,24 @@ the admin role; a rater or operator gets 403 before anything is read.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from pydantic import BaseModel, Field
-from sqlalchemy import select
-from starlette.background import BackgroundTask
 
-from server import export
+from server import auth
 from server.agreement import DEFAULT_METRIC, agreement_from_db
-from server.api.deps import AdminUser, AppContext, Ctx, StrictQueryRoute
+from server.api.deps import AdminUser, AppContext, Ctx, StrictRoute
 from server.api.errors import ERROR_RESPONSES
-from server.api.schemas import INT32_MAX
-from server.db.models import Rater
+from server.api.schemas import INT32_MAX, Digits
+from server.export import dataset, pseudonyms, reading, scratch, segments, tables
+from server.judgements import iter_batches
 
 router = APIRouter(
-    prefix="/admin", tags=["admin"], responses=ERROR_RESPONSES, route_class=StrictQueryRoute
+    prefix="/admin", tags=["admin"], responses=ERROR_RESPONSES, route_class=StrictRoute
 )
 
 MetricName = Literal["nominal", "ordinal", "interval"]
@@ -84,13 +82,13 @@ def agreement(
     """Krippendorff's alpha over raters (interval metric by default; nominal and ordinal
     beside it) and each rater's agreement with the leave-one-out consensus and gold pairs.
     Raters are listed by id and name."""
-    as_of = export.max_judgement_id(ctx.db)
+    as_of = reading.max_judgement_id(ctx.db)
     report = agreement_from_db(
         ctx.db, metric=metric, include_gold=include_gold, as_of_judgement_id=as_of
     ).to_json()
     ids = [r["rater"] for r in report["raters"]]
     with ctx.db.read() as session:
-        names = dict(session.execute(select(Rater.id, Rater.name).where(Rater.id.in_(ids))).all())
+        names = auth.rater_names(session, ids)
     raters = [
         RaterAgreementOut(
             rater_id=r["rater"],
@@ -101,12 +99,6 @@ def agreement(
     ]
     report.update(raters=raters, as_of_judgement_id=as_of)
     return AgreementOut(**report)
-
-
-def _open_store(ctx: AppContext):
-    """The app's segment store (opened once, shared with the replay route; a missing store
-    directory is a 503 naming it, not a 500)."""
-    return ctx.segment_store()
 
 
 _MEDIA = {"jsonl": "application/x-ndjson", "parquet": "application/vnd.apache.parquet"}
@@ -136,52 +128,56 @@ def export_table(
     as_of: Annotated[
         int | None,
         Query(ge=0, le=INT32_MAX, description="include judgements with id <= this (snapshot)"),
+        Digits,
     ] = None,
 ):
     """One file of the dataset export: every judgement with both segments' arrays, the
     per-pair aggregate, or the metadata. The response header ``X-Fapl-As-Of-Judgement-Id``
     names the snapshot; pass it as ``as_of`` to fetch the other tables of the same set."""
     db = ctx.db
-    snapshot = export.max_judgement_id(db) if as_of is None else as_of
-    deployment_salt = export.salt_from_env()
-    salt = deployment_salt if deployment_salt is not None else export.new_salt()
-    meta = export.base_metadata(format, snapshot, deployment_salt=deployment_salt is not None)
+    snapshot = reading.max_judgement_id(db) if as_of is None else as_of
+    deployment_salt = pseudonyms.salt_from_env()
+    salt = deployment_salt if deployment_salt is not None else pseudonyms.new_salt()
+    meta = dataset.base_metadata(format, snapshot, deployment_salt=deployment_salt is not None)
     headers = {"X-Fapl-As-Of-Judgement-Id": str(snapshot)}
 
     if table == "metadata":
-        n_j, n_p = export.count_rows(db, as_of=snapshot)
+        n_j, n_p = reading.count_rows(db, as_of=snapshot)
         meta.update(
             n_judgements=n_j,
             n_pairs=n_p,
-            agreement=export.pseudonymous_agreement(db, salt, as_of=snapshot),
+            agreement=dataset.pseudonymous_agreement(db, salt, as_of=snapshot),
         )
         return JSONResponse(meta, headers=headers)
 
     filename = meta["files"][table]
     headers["Content-Disposition"] = f'attachment; filename="{filename}"'
     if table == "pairs":
-        pairs = export.iter_pair_rows(db, as_of=snapshot)
+        pairs = reading.iter_pair_rows(db, as_of=snapshot)
         if format == "jsonl":
             return StreamingResponse(
-                (export.pair_jsonl_line(p).encode() for p in pairs),
+                (tables.pair_jsonl_line(p).encode() for p in pairs),
                 media_type=_MEDIA[format],
                 headers=headers,
             )
-        return _parquet_file(lambda path: export.write_pairs(path, "parquet", pairs, meta), headers)
+        return _parquet_file(
+            ctx, lambda path: tables.write_pairs(path, "parquet", pairs, meta), headers
+        )
 
-    store = _open_store(ctx)
-    cache = export.SegmentCache(store.read)
-    batches = export.iter_judgement_rows(db, salt, as_of=snapshot)
+    # The store's own errors name no server path (AppContext.segment_store).
+    cache = segments.SegmentCache(ctx.segment_store().read)
+    names = pseudonyms.Pseudonyms(salt)
+    batches = iter_batches(db, as_of=snapshot)
     if format == "jsonl":
 
         def lines() -> Iterator[bytes]:
             for rows in batches:
-                yield "".join(export.judgement_jsonl_lines(rows, cache)).encode()
+                yield "".join(tables.judgement_jsonl_lines(rows, names, cache)).encode()
 
         return StreamingResponse(lines(), media_type=_MEDIA[format], headers=headers)
 
     def write(path: Any) -> None:
-        writer = export.JudgementWriter(path, "parquet", cache, metadata=meta)
+        writer = tables.JudgementWriter(path, "parquet", cache, names, metadata=meta)
         try:
             for rows in batches:
                 writer.write(rows)
@@ -190,28 +186,29 @@ def export_table(
             raise
         writer.close()
 
-    return _parquet_file(write, headers)
+    return _parquet_file(ctx, write, headers)
 
 
-def _parquet_file(write, headers: dict[str, str]) -> FileResponse:
-    """Write a Parquet file to a private temporary directory and send it; the file is
-    deleted once sent (Parquet's footer comes last, so it cannot be streamed as it grows)."""
-    tmpdir = tempfile.mkdtemp(prefix="fapl-export-")
-    path = os.path.join(tmpdir, "table.parquet")
-    try:
+class _ScratchFileResponse(FileResponse):
+    """A FileResponse whose scratch directory is removed once the response ends, however it
+    ends: sent, the client gone, the server shutting down."""
+
+    def __init__(self, path: Path, scratch_dir: Path, **kwargs: Any) -> None:
+        super().__init__(path, **kwargs)
+        self.scratch_dir = scratch_dir
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            scratch.remove(self.scratch_dir)
+
+
+def _parquet_file(ctx: AppContext, write, headers: dict[str, str]) -> FileResponse:
+    """Write a Parquet file into a scratch directory of its own (Parquet's footer comes
+    last: it cannot be streamed as it grows), then send it; the directory is removed when
+    writing fails and when the response ends (:mod:`server.export.scratch`)."""
+    with ctx.scratch.directory() as tmpdir:
+        path = tmpdir / "table.parquet"
         write(path)
-    except BaseException:
-        _remove(tmpdir)
-        raise
-    return FileResponse(
-        path,
-        media_type=_MEDIA["parquet"],
-        headers=headers,
-        background=BackgroundTask(_remove, tmpdir),
-    )
-
-
-def _remove(tmpdir: str) -> None:
-    for name in os.listdir(tmpdir):
-        os.unlink(os.path.join(tmpdir, name))
-    os.rmdir(tmpdir)
+    return _ScratchFileResponse(path, tmpdir, media_type=_MEDIA["parquet"], headers=headers)

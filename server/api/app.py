@@ -7,24 +7,29 @@ as they like.
 
 from __future__ import annotations
 
-import importlib
+import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from datetime import datetime
 
 from fastapi import FastAPI
 
-from server.api import admin, home, operator, rater, trainer
-from server.api.deps import API_PREFIX, AppContext, StrictQueryRoute
+from server.api import admin, admin_data, home, operator, rater, runs
+from server.api.deps import API_PREFIX, AppContext, StrictRoute
 from server.api.errors import install_error_handlers
 from server.api.middleware import BodySizeLimit
 from server.db.engine import Database
 from server.db.migrate import check_schema
 from server.db.models import utcnow
+from server.errors import Unavailable
+from server.export.scratch import ExportScratch
 from server.settings import Settings
 
-# Routers other modules contribute, included when they are installed.
-OPTIONAL_ROUTERS = ("server.api.admin_data",)
+log = logging.getLogger(__name__)
+
+# Every router of the API, in the order the schema lists them: a plain list, so that a
+# renamed or missing module fails loudly here instead of silently dropping its routes.
+ROUTERS = (rater.router, runs.router, operator.router, admin.router, admin_data.router)
 
 
 def create_app(
@@ -55,8 +60,13 @@ def create_app(
                 db.dispose()
             raise
 
+    context = AppContext(
+        settings=settings, db=db, clock=clock, scratch=ExportScratch(settings.export_tmp_dir)
+    )
+
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        start_up_sweeps(context)
         yield
         if owns_db:
             db.dispose()
@@ -74,21 +84,13 @@ def create_app(
         lifespan=lifespan,
     )
     # Every route refuses undeclared query parameters; the routers use the same class.
-    app.router.route_class = StrictQueryRoute
-    app.state.fapl = AppContext(settings=settings, db=db, clock=clock)
+    app.router.route_class = StrictRoute
+    app.state.fapl = context
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
 
-    for module in (rater, trainer, operator, admin):
-        app.include_router(module.router, prefix=API_PREFIX)
-    for name in OPTIONAL_ROUTERS:
-        try:
-            extra = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:  # the module exists but one of its imports is missing
-                raise
-            continue
-        app.include_router(extra.router, prefix=API_PREFIX)
+    for router in ROUTERS:
+        app.include_router(router, prefix=API_PREFIX)
     app.include_router(home.router)  # GET /: where the docs and the token are
 
     @app.get("/healthz", tags=["health"], include_in_schema=True)
@@ -97,3 +99,15 @@ def create_app(
         return {"status": "ok"}
 
     return app
+
+
+def start_up_sweeps(ctx: AppContext) -> None:
+    """Remove what a crash left behind: export files in the scratch directory whose process
+    is gone, and the segment writers' stale temporary files (opening the store does that,
+    and indexes it for the first replay). A store directory that does not exist yet is no
+    error here: its routes answer 503 until it does."""
+    ctx.scratch.sweep()
+    try:
+        ctx.segment_store()
+    except Unavailable:
+        log.warning("the segment store is not available yet; replay and export answer 503")

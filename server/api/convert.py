@@ -6,8 +6,10 @@ from urllib.parse import quote
 
 from server.api import schemas
 from server.api.deps import API_PREFIX
-from server.assignment import Lease, StoredJudgement
+from server.assignment import Lease
 from server.db.models import AuditLog, Rater, Run
+from server.judgements import JudgementRecord
+from server.registry import QueryState, RunStatus
 
 
 def replay_url(segment_id: str) -> str:
@@ -29,7 +31,8 @@ def pair(lease: Lease) -> schemas.Pair:
     )
 
 
-def judgement(j: StoredJudgement, created: bool) -> schemas.JudgementOut:
+def judgement(j: JudgementRecord, created: bool) -> schemas.JudgementOut:
+    """What the rater who submitted it is told: not whether the pair was gold."""
     return schemas.JudgementOut(
         id=j.id,
         query_id=j.query_id,
@@ -37,6 +40,50 @@ def judgement(j: StoredJudgement, created: bool) -> schemas.JudgementOut:
         display_order=j.display_order,
         created_at=j.created_at,
         created=created,
+    )
+
+
+def judgement_record(j: JudgementRecord) -> schemas.JudgementRecord:
+    """The operator's (trainer's) view: every field."""
+    return schemas.JudgementRecord(
+        id=j.id,
+        query_id=j.query_id,
+        rater_id=j.rater_id,
+        segment_a=j.segment_a,
+        segment_b=j.segment_b,
+        preference=j.preference,
+        display_order=j.display_order,
+        time_to_decide_ms=j.time_to_decide_ms,
+        is_gold=j.is_gold,
+        run_id=j.run_id,
+        created_at=j.created_at,
+    )
+
+
+def query(q: QueryState) -> schemas.QueryOut:
+    return schemas.QueryOut(
+        id=q.id,
+        segment_a=q.segment_a,
+        segment_b=q.segment_b,
+        priority=q.priority,
+        required_judgements=q.required_judgements,
+        status=q.status,
+        is_gold=q.is_gold,
+        run_id=q.run_id,
+        judgements=q.judgements,
+    )
+
+
+def run_status(st: RunStatus) -> schemas.RunStatusOut:
+    return schemas.RunStatusOut(
+        id=st.run.id,
+        kind=st.run.kind,
+        status=st.run.status,
+        message=st.run.message,
+        segments=st.segments,
+        queries=st.queries,
+        judgements=st.judgements,
+        last_judgement_id=st.last_judgement_id,
     )
 
 

@@ -9,23 +9,26 @@ Routers declare who may call them with one of the ``*User`` annotations below, e
 FastAPI resolves the annotation to the :class:`RoleBearer` for that role: a missing,
 unknown or disabled token is a 401, a role below the minimum a 403, before the handler
 runs. Tokens are cached for a few seconds (:class:`server.auth.PrincipalCache` states the
-bound). Every router uses :class:`StrictQueryRoute`, which refuses undeclared query
-parameters.
+bound). Every router uses :class:`StrictRoute`, which refuses undeclared query
+parameters and unreadable bodies.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Annotated, Any
 
-from fastapi import Depends, Request, Response, Security
+from fastapi import Depends, Path, Query, Request, Response, Security
 from fastapi.routing import APIRoute
 from fastapi.security import HTTPBearer
 from starlette.concurrency import run_in_threadpool
 
+from server.api import schemas
+from server.api.body import JSONBodyRequest
 from server.auth import (
     Principal,
     PrincipalCache,
@@ -34,10 +37,35 @@ from server.auth import (
     require_role,
 )
 from server.db.engine import Database
-from server.errors import InvalidInput, Unauthenticated, Unavailable
+from server.errors import (
+    BadRequest,
+    InvalidInput,
+    Unauthenticated,
+    Unavailable,
+    UnsupportedMediaType,
+)
+from server.export.scratch import ExportScratch
 from server.settings import Settings
+from server.store import SegmentStore
+
+log = logging.getLogger(__name__)
 
 API_PREFIX = "/api/v1"
+
+# Ids and counts in paths and query strings: plain decimal digits only ("1.0", "+1", "true"
+# are refused; pydantic alone would read "1.0" and "+1" as 1).
+# (The bounds go first: after a validator, FastAPI would publish them as "ge"/"le", which
+# JSON Schema does not know, instead of "minimum"/"maximum".)
+PathId = Annotated[int, Path(ge=1, le=schemas.INT32_MAX), schemas.Digits]
+Cursor = Annotated[int, Query(ge=0, le=schemas.INT32_MAX, description="cursor"), schemas.Digits]
+OptionalId = Annotated[int | None, Query(ge=1, le=schemas.INT32_MAX), schemas.Digits]
+
+
+def limit_param(maximum: int) -> Any:
+    """A page size in the query string, 1..``maximum``."""
+    return Annotated[int, Query(ge=1, le=maximum), schemas.Digits]
+
+
 BEARER_SCHEME_NAME = "bearer"
 BEARER_DESCRIPTION = "A fapl token (`fapl raters add NAME --role ROLE` prints one)."
 
@@ -55,6 +83,8 @@ class AppContext:
     # Tokens authenticated recently; routes that disable a rater or change a role call
     # principals.forget(rater_id).
     principals: PrincipalCache = field(default_factory=PrincipalCache, repr=False)
+    # Where Parquet exports are written before they are sent (swept on start).
+    scratch: ExportScratch = field(default_factory=ExportScratch, repr=False)
 
     def look_up_principal(self, digest: str) -> Principal:
         """Authenticate a token digest against the database and cache the answer."""
@@ -64,22 +94,28 @@ class AppContext:
         self.principals.put(digest, principal, generation)
         return principal
 
-    def segment_store(self):
-        """The app's :class:`server.store.SegmentStore`, opened once and shared.
+    def segment_store(self) -> SegmentStore:
+        """The app's :class:`server.store.SegmentStore`, opened once and shared (opening it
+        removes writers' stale temporary files).
 
-        Raises Unavailable (503) naming the directory if the store cannot be opened, so a
-        misconfigured ``--store`` is reported as such instead of as a 500.
+        Raises Unavailable (503) if the store cannot be opened, so a misconfigured
+        ``--store`` is reported as such instead of as a 500. The message does not name the
+        directory (clients have no business knowing the server's paths); the log does.
         """
         if self.store is not None:
             return self.store
-        from server.store import SegmentStore
-
         with self._store_lock:
             if self.store is None:
                 try:
-                    self.store = SegmentStore(self.settings.store_dir, on_corrupt="skip")
+                    self.store = SegmentStore(
+                        self.settings.store_dir, on_corrupt="skip", paths_in_errors=False
+                    )
                 except (FileNotFoundError, NotADirectoryError) as exc:
-                    raise Unavailable(str(exc)) from exc
+                    log.error("cannot open the segment store: %s", exc)
+                    raise Unavailable(
+                        "the segment store is not available (its directory does not exist; "
+                        "the server log names it)"
+                    ) from exc
         return self.store
 
 
@@ -172,17 +208,35 @@ def reject_unknown_query_parameters(request: Request) -> None:
         raise InvalidInput(f"unknown query parameter(s) {unknown}: this route takes {expected}")
 
 
-class StrictQueryRoute(APIRoute):
-    """An APIRoute that checks the query string (:func:`reject_unknown_query_parameters`)
-    before FastAPI solves the route's dependencies, and only when there is one: a check
-    per request without a dependency to solve."""
+class StrictRoute(APIRoute):
+    """An APIRoute that checks a request before FastAPI solves the route's dependencies:
+
+    - the query string (:func:`reject_unknown_query_parameters`), only when there is one;
+    - on routes with a body, the body itself (:class:`server.api.body.JSONBodyRequest`:
+      content type, encoding, JSON). A body that cannot be read is refused only after the
+      caller is authenticated, so a request without a valid token gets its 401 (or 403)
+      whatever its body says.
+    """
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
+        bearer = next(
+            (d.call for d in self.dependant.dependencies if isinstance(d.call, RoleBearer)),
+            None,
+        )
+        has_body = self.body_field is not None
 
-        async def strict_query_handler(request: Request) -> Response:
+        async def strict_handler(request: Request) -> Response:
             if request.scope.get("query_string"):
                 reject_unknown_query_parameters(request)
+            if has_body:
+                request = JSONBodyRequest(request.scope, request.receive)
+                try:
+                    await request.check_body()
+                except (BadRequest, UnsupportedMediaType):
+                    if bearer is not None:
+                        await bearer(request)  # 401/403 first
+                    raise
             return await handler(request)
 
-        return strict_query_handler
+        return strict_handler

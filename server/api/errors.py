@@ -18,6 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.api.schemas import ErrorBody
 from server.errors import (
+    BadRequest,
     Conflict,
     DomainError,
     Forbidden,
@@ -26,15 +27,18 @@ from server.errors import (
     SchemaNotReady,
     Unauthenticated,
     Unavailable,
+    UnsupportedMediaType,
 )
 
 log = logging.getLogger(__name__)
 
 STATUS_BY_ERROR: tuple[tuple[type[DomainError], int], ...] = (
+    (BadRequest, 400),
     (Unauthenticated, 401),
     (Forbidden, 403),
     (NotFound, 404),
     (Conflict, 409),
+    (UnsupportedMediaType, 415),
     (InvalidInput, 422),
     (SchemaNotReady, 503),
     (Unavailable, 503),
@@ -42,10 +46,15 @@ STATUS_BY_ERROR: tuple[tuple[type[DomainError], int], ...] = (
 
 # Documented on every route, so the OpenAPI schema says what a client may meet.
 ERROR_RESPONSES: dict[int | str, dict] = {
-    400: {"model": ErrorBody, "description": "the body cannot be read (e.g. not UTF-8)"},
+    400: {
+        "model": ErrorBody,
+        "description": "the body cannot be read as JSON: not UTF-8, not JSON, NaN or a "
+        "number too large, nested too deeply",
+    },
     401: {"model": ErrorBody, "description": "missing, unknown or disabled token"},
     403: {"model": ErrorBody, "description": "your role does not allow this"},
     413: {"model": ErrorBody, "description": "request body too large"},
+    415: {"model": ErrorBody, "description": "a body not sent as application/json"},
     422: {"model": ErrorBody, "description": "malformed or invalid request"},
 }
 

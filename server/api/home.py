@@ -14,9 +14,9 @@ import textwrap
 
 from fastapi import APIRouter, Request, Response
 
-from server.api.deps import API_PREFIX, StrictQueryRoute
+from server.api.deps import API_PREFIX, StrictRoute
 
-router = APIRouter(route_class=StrictQueryRoute)
+router = APIRouter(route_class=StrictRoute)
 
 TITLE = "fapl labelling service"
 TOKEN = (

@@ -1,30 +1,30 @@
-"""Routes for operators: create, list, inspect and cancel training jobs."""
+"""Routes for operators: create, list, inspect and cancel training jobs. The write routes
+build their answer inside their write job (:mod:`server.api.respond`)."""
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Path, Query
+from fastapi import APIRouter, Response
 
 from server import jobs
-from server.api import convert, schemas
-from server.api.deps import Ctx, OperatorUser, StrictQueryRoute
+from server.api import convert, respond, schemas
+from server.api.deps import Ctx, OperatorUser, PathId, StrictRoute, limit_param
 from server.api.errors import ERROR_RESPONSES
 
-router = APIRouter(tags=["operator"], responses=ERROR_RESPONSES, route_class=StrictQueryRoute)
+router = APIRouter(tags=["operator"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
-JobId = Annotated[int, Path(ge=1, le=schemas.INT32_MAX)]
+JobId = PathId
 
 
 @router.post("/jobs", response_model=schemas.Job, status_code=201)
-def create_job(body: schemas.JobIn, user: OperatorUser, ctx: Ctx):
+def create_job(body: schemas.JobIn, user: OperatorUser, ctx: Ctx) -> Response:
     """Queue a training job; a trainer worker claims it (POST /jobs/claim)."""
     now = ctx.clock()
-    return ctx.db.run_write(
-        lambda session: convert.job(
-            jobs.create_job(session, body.kind, body.config, actor_id=user.id, now=now)
-        )
-    )
+
+    def write(session) -> Response:
+        run = jobs.create_job(session, body.kind, body.config, actor_id=user.id, now=now)
+        return respond.encode(convert.job(run), 201)
+
+    return ctx.db.run_write(write)
 
 
 @router.get("/jobs", response_model=list[schemas.Job])
@@ -32,7 +32,7 @@ def list_jobs(
     user: OperatorUser,
     ctx: Ctx,
     status: schemas.RunStatusName | None = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    limit: limit_param(1000) = 100,
 ):
     """Jobs, newest first."""
     with ctx.db.read() as session:
@@ -52,9 +52,12 @@ def get_job(job_id: JobId, user: OperatorUser, ctx: Ctx):
     response_model=schemas.Job,
     responses={404: {"model": schemas.ErrorBody}, 409: {"model": schemas.ErrorBody}},
 )
-def cancel_job(job_id: JobId, user: OperatorUser, ctx: Ctx):
+def cancel_job(job_id: JobId, user: OperatorUser, ctx: Ctx) -> Response:
     """Cancel a queued or running job; its open queries are withdrawn."""
     now = ctx.clock()
-    return ctx.db.run_write(
-        lambda session: convert.job(jobs.cancel_job(session, job_id, actor_id=user.id, now=now))
-    )
+
+    def write(session) -> Response:
+        run = jobs.cancel_job(session, job_id, actor_id=user.id, now=now)
+        return respond.encode(convert.job(run))
+
+    return ctx.db.run_write(write)

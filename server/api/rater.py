@@ -3,34 +3,21 @@ and the replay data of a segment."""
 
 from __future__ import annotations
 
-import functools
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Response
 from fastapi.responses import StreamingResponse
-from pydantic import BaseModel
 
 from server import assignment
-from server.api import convert, schemas
-from server.api.deps import Ctx, RaterUser, StrictQueryRoute
+from server.api import convert, respond, schemas
+from server.api.deps import Ctx, PathId, RaterUser, StrictRoute
 from server.api.errors import ERROR_RESPONSES
 from server.api.replay import stream_segment
 
-router = APIRouter(tags=["rater"], responses=ERROR_RESPONSES, route_class=StrictQueryRoute)
+router = APIRouter(tags=["rater"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
-JSON = "application/json"
-QueryId = Annotated[int, Path(ge=1, le=schemas.INT32_MAX)]
+QueryId = PathId
 SegmentIdPath = Annotated[str, Path(min_length=1, max_length=200, pattern=r"^[^\x00]*$")]
-
-
-def _json(model: BaseModel, status_code: int = 200) -> Response:
-    """The model as a JSON response, serialised by pydantic-core in one call.
-
-    The hot routes return this instead of the model: FastAPI would validate the model again
-    against the route's ``response_model`` and encode it in Python. The documented schema
-    (``response_model``) is the same, and so is the JSON.
-    """
-    return Response(model.model_dump_json(), status_code=status_code, media_type=JSON)
 
 
 @router.get("/me", response_model=schemas.Me)
@@ -41,7 +28,8 @@ async def me(user: RaterUser) -> schemas.Me:
 
 # The hot routes are coroutines: their DB work is a Core-only (orm=False) job for the
 # database's one writer (Database.run_write_async; on SQLite the event loop runs it itself),
-# awaited without a thread-pool hop, and answered after its commit.
+# awaited without a thread-pool hop, and answered after its commit. The job builds the
+# answer (respond.encode) before it returns, inside the transaction: see server.api.respond.
 
 
 @router.post("/pairs/next", response_model=schemas.NextPair)
@@ -51,17 +39,14 @@ async def next_pair(user: RaterUser, ctx: Ctx) -> Response:
     The segments are in DB order (A, B); show them in ``display_order``.
     """
     s, now = ctx.settings, ctx.clock()
-    lease = await ctx.db.run_write_async(
-        functools.partial(
-            assignment.next_pair,
-            rater_id=user.id,
-            now=now,
-            lease_seconds=s.lease_seconds,
-            gold_rate=s.gold_rate,
-        ),
-        orm=False,
-    )
-    return _json(schemas.NextPair(pair=None if lease is None else convert.pair(lease)))
+
+    def job(conn) -> Response:
+        lease = assignment.next_pair(
+            conn, user.id, now=now, lease_seconds=s.lease_seconds, gold_rate=s.gold_rate
+        )
+        return respond.encode(schemas.NextPair(pair=None if lease is None else convert.pair(lease)))
+
+    return await ctx.db.run_write_async(job, orm=False)
 
 
 @router.post(
@@ -72,11 +57,12 @@ async def next_pair(user: RaterUser, ctx: Ctx) -> Response:
 async def release(query_id: QueryId, user: RaterUser, ctx: Ctx) -> Response:
     """Skip a leased pair: it goes back to the pool and is not offered to you again."""
     now = ctx.clock()
-    released = await ctx.db.run_write_async(
-        functools.partial(assignment.release, rater_id=user.id, query_id=query_id, now=now),
-        orm=False,
-    )
-    return _json(schemas.Released(query_id=query_id, released=released))
+
+    def job(conn) -> Response:
+        released = assignment.release(conn, user.id, query_id, now=now)
+        return respond.encode(schemas.Released(query_id=query_id, released=released))
+
+    return await ctx.db.run_write_async(job, orm=False)
 
 
 @router.post(
@@ -93,20 +79,21 @@ async def submit(body: schemas.JudgementIn, user: RaterUser, ctx: Ctx) -> Respon
     """Store your judgement of a leased pair. Submitting the same answer again is safe: it
     returns the stored judgement (status 200) instead of storing a second one."""
     now = ctx.clock()
-    result = await ctx.db.run_write_async(
-        functools.partial(
-            assignment.submit,
-            rater_id=user.id,
-            query_id=body.query_id,
+
+    def job(conn) -> Response:
+        result = assignment.submit(
+            conn,
+            user.id,
+            body.query_id,
             preference=body.preference,
             display_order=body.display_order,
             time_to_decide_ms=body.time_to_decide_ms,
             now=now,
-        ),
-        orm=False,
-    )
-    out = convert.judgement(result.judgement, result.created)
-    return _json(out, 201 if result.created else 200)
+        )
+        out = convert.judgement(result.judgement, result.created)
+        return respond.encode(out, 201 if result.created else 200)
+
+    return await ctx.db.run_write_async(job, orm=False)
 
 
 @router.get("/me/progress", response_model=schemas.Progress)

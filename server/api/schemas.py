@@ -1,7 +1,8 @@
 """Request and response bodies of the HTTP API (pydantic), kept apart from the ORM models.
 
 Every request model forbids unknown fields, so a misspelt field is an error rather than
-silently ignored.
+silently ignored, and is strict: a value must have its JSON type (no boolean or float
+where an id is expected). Free-form JSON fields follow :mod:`server.json_fields`.
 """
 
 from __future__ import annotations
@@ -12,17 +13,20 @@ from typing import Annotated, Any, Literal
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     StrictFloat,
     StrictInt,
     StringConstraints,
+    ValidationInfo,
     WithJsonSchema,
     field_validator,
 )
 
 from server.assignment import preference_from_label
 from server.errors import InvalidInput
+from server.json_fields import MAX_BYTES, MAX_DEPTH, check_json_object
 
 Role = Literal["rater", "operator", "admin"]
 DisplayOrder = Literal["AB", "BA"]
@@ -41,16 +45,26 @@ def _text(max_length: int, min_length: int = 1) -> Any:
     ]
 
 
-def _no_nul(value: Any, where: str = "value") -> Any:
-    if isinstance(value, str) and "\x00" in value:
-        raise ValueError(f"{where} contains a NUL character, which cannot be stored")
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _no_nul(k, "a key")
-            _no_nul(v, f"the value of {k!r}")
-    elif isinstance(value, list):
-        for item in value:
-            _no_nul(item, where)
+def _free_form(value: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+    """The free-form JSON rule (:mod:`server.json_fields`), naming the field."""
+    try:
+        return check_json_object(value, info.field_name or "value")
+    except InvalidInput as exc:
+        raise ValueError(exc.message) from None
+
+
+def _decimal_digits(value: Any) -> Any:
+    """A path or query id as plain decimal digits: ``1.0``, ``+1``, `` 1`` or ``true`` are
+    no ids (pydantic would read the first three as 1)."""
+    if isinstance(value, str) and not (value.isascii() and value.isdigit()):
+        raise ValueError(f"{value[:40]!r} is not an id: expected decimal digits, e.g. 12")
+    return value
+
+
+def _not_a_boolean(value: Any) -> Any:
+    # Literal[1.0, ...] would take true for 1.0 (True == 1.0 in Python).
+    if isinstance(value, bool):
+        raise ValueError(f"{value!r} is a boolean: expected 1.0, 0.5 or 0.0")
     return value
 
 
@@ -58,9 +72,19 @@ Number = StrictFloat | StrictInt
 LabelPair = Annotated[list[Number], Field(min_length=2, max_length=2)]
 SegmentId = _text(200)
 Id = Annotated[int, Field(ge=1, le=INT32_MAX)]
+# An id (or cursor) in a path or query string: decimal digits only.
+Digits = BeforeValidator(_decimal_digits)
 Count = Annotated[int, Field(ge=0, le=INT32_MAX)]
 Name = _text(100)
-JSONObject = Annotated[dict[str, Any], AfterValidator(_no_nul)]
+# A free-form JSON object: bounded depth and size, finite numbers (server.json_fields).
+JSONObject = Annotated[
+    dict[str, Any],
+    AfterValidator(_free_form),
+    Field(
+        description=f"a JSON object nested at most {MAX_DEPTH} levels deep, at most "
+        f"{MAX_BYTES} bytes as JSON, finite numbers only"
+    ),
+]
 
 # What the schema promises for a label: exactly the accepted values (validation itself is
 # server.assignment.preference_from_label, which names anything else).
@@ -73,7 +97,10 @@ LABEL_JSON_SCHEMA = {
 
 
 class Request(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A request body: unknown fields are errors, and values are taken as their JSON type
+    only (strict: ``true`` is no id, ``1.0`` no count, ``"1"`` no number)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class ErrorBody(BaseModel):
@@ -195,7 +222,7 @@ class QueryIn(Request):
         default=None, description="K; omitted: the service default"
     )
     is_gold: bool = False
-    gold_preference: Preference | None = None
+    gold_preference: Annotated[Preference, BeforeValidator(_not_a_boolean)] | None = None
     run_id: Id | None = None
     key: _text(200) | None = Field(
         default=None, description="optional unique name: re-registering it is a no-op"

@@ -44,7 +44,7 @@ class SegmentNotFound(StoreError, NotFound, KeyError):
     """No file of the store holds a segment with this id."""
 
     def __init__(self, segment_id: str, root: Path | str | None = None) -> None:
-        where = f" in segment store {str(root)!r}" if root is not None else ""
+        where = f" in segment store {str(root)!r}" if root is not None else " in the segment store"
         NotFound.__init__(self, f"unknown segment id {segment_id!r}{where}")
         self.segment_id = segment_id
 

@@ -21,6 +21,7 @@ import hashlib
 import logging
 import os
 import threading
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,9 @@ __all__ = ["SegmentStore"]
 log = logging.getLogger(__name__)
 
 _ON_CORRUPT = ("raise", "skip")
+# A writer's temporary file untouched this long belongs to a writer that died: a batch is
+# written in seconds.
+STALE_TEMP_SECONDS = 3600.0
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,11 @@ def _is_segment_file(name: str) -> bool:
     return name.endswith(".mcap") and not name.startswith(".")
 
 
+def _is_temp_file(name: str) -> bool:
+    """A writer's ``.<name>.<random>.tmp`` (server.store.writer)."""
+    return name.startswith(".") and name.endswith(".tmp")
+
+
 class SegmentStore:
     """The segment files of one directory.
 
@@ -63,7 +72,10 @@ class SegmentStore:
     and by :meth:`read`. ``on_corrupt``:
     ``"raise"`` (default) makes a refresh fail with :class:`CorruptStoreFile` while a
     damaged file is present; ``"skip"`` logs it, leaves its segments out and lists it in
-    :meth:`corrupt_files`. ``create``: make ``root`` if it does not exist.
+    :meth:`corrupt_files`. ``create``: make ``root`` if it does not exist. ``sweep_temp``:
+    delete writers' temporary files older than :data:`STALE_TEMP_SECONDS` on opening.
+    ``paths_in_errors=False``: errors name the store's files by name only and never its
+    directory (the service's store: its errors reach clients).
     """
 
     def __init__(
@@ -74,6 +86,8 @@ class SegmentStore:
         summary_cache_size: int = 16,
         on_corrupt: str = "raise",
         create: bool = False,
+        sweep_temp: bool = True,
+        paths_in_errors: bool = True,
     ) -> None:
         if on_corrupt not in _ON_CORRUPT:
             raise ValueError(f"on_corrupt must be one of {_ON_CORRUPT}, got {on_corrupt!r}")
@@ -90,6 +104,9 @@ class SegmentStore:
         self._files: dict[str, _FileEntry] = {}
         self._by_id: dict[str, SegmentRef] = {}
         self._dupes: dict[str, list[Path]] = {}
+        self._paths_in_errors = paths_in_errors
+        if sweep_temp:
+            self.remove_stale_temp_files()
         self.refresh()
 
     @property
@@ -167,11 +184,31 @@ class SegmentStore:
             return {self._root / n: e.error for n, e in self._files.items() if e.error}
 
     def stale_temp_files(self) -> list[Path]:
-        """Temporary files left by writers that died before publishing (safe to delete once
-        no writer is running)."""
-        return sorted(
-            p for p in self._root.iterdir() if p.name.startswith(".") and p.name.endswith(".tmp")
-        )
+        """Temporary files left by writers that died before publishing (or, while a writer
+        runs, its file in progress)."""
+        return sorted(p for p in self._root.iterdir() if _is_temp_file(p.name))
+
+    def remove_stale_temp_files(
+        self, older_than: float = STALE_TEMP_SECONDS, *, now: float | None = None
+    ) -> list[Path]:
+        """Delete the writers' temporary files last modified more than ``older_than``
+        seconds ago: a writer in progress keeps its file fresh, one that died left it.
+        Returns the files removed. Runs when a store is opened (``sweep_temp``); a store
+        this process may not write to is left as it is (logged)."""
+        now = time.time() if now is None else now
+        removed = []
+        for path in self.stale_temp_files():
+            try:
+                if now - path.stat().st_mtime > older_than:
+                    path.unlink()
+                    removed.append(path)
+            except FileNotFoundError:
+                continue  # published or removed meanwhile
+            except PermissionError as exc:
+                log.warning("cannot remove the stale temporary file %s: %s", path, exc)
+        if removed:
+            log.info("removed %d stale temporary file(s) from %s", len(removed), self._root)
+        return removed
 
     def list_segments(
         self,
@@ -212,13 +249,15 @@ class SegmentStore:
             if segment_id not in self._by_id:
                 self.refresh()
             if segment_id in self._dupes:
-                files = ", ".join(str(p) for p in self._dupes[segment_id])
+                files = ", ".join(
+                    str(p) if self._paths_in_errors else p.name for p in self._dupes[segment_id]
+                )
                 raise DuplicateSegmentError(
                     f"segment id {segment_id!r} is in several files: {files}"
                 )
             ref = self._by_id.get(segment_id)
         if ref is None:
-            raise SegmentNotFound(segment_id, self._root)
+            raise SegmentNotFound(segment_id, self._root if self._paths_in_errors else None)
         return ref
 
     def __contains__(self, segment_id: object) -> bool:

@@ -374,3 +374,48 @@ def fapl_serve(
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+# -- every read route, after every accepted write --------------------------------------------
+
+
+def read_every_route(api: Api) -> int:
+    """GET every read route of the API for every object in the database, as admin: each
+    must answer 200 with a body that parses (a segment registered but not in the store: 404).
+    A write that was accepted must never leave a row some route cannot serve. Returns the
+    number of requests made."""
+    from server.db.models import Query, Run, Segment
+
+    with api.database.read() as s:
+        runs = list(s.scalars(select(Run.id)))
+        queries = list(s.scalars(select(Query.id)))
+        segments = list(s.scalars(select(Segment.id)))
+    V = "/api/v1"
+    paths = [f"{V}/me", f"{V}/me/progress", f"{V}/raters", f"{V}/jobs"]
+    paths += [f"{V}/jobs?status={st}" for st in ("queued", "running", "done", "failed")]
+    paths += [f"{V}/jobs/{i}" for i in runs] + [f"{V}/runs/{i}/status" for i in runs]
+    paths += [f"{V}/queries/{i}" for i in queries]
+    paths += [f"{V}/judgements?after=0&limit=10000", f"{V}/audit?after=0&limit=1000"]
+    paths += [f"{V}/judgements?run_id={i}" for i in runs]
+    paths += [f"{V}/admin/agreement?metric={m}" for m in ("interval", "nominal", "ordinal")]
+    paths += [
+        f"{V}/admin/export?table={t}&format={f}"
+        for t in ("judgements", "pairs", "metadata")
+        for f in ("jsonl", "parquet")
+    ]
+    from urllib.parse import quote
+
+    records = [f"{V}/segments/{quote(i, safe='')}/records" for i in segments]
+    for path in paths + records:
+        r = api.client.get(path, headers=api.admin)
+        allowed = (200, 404) if path in records else (200,)
+        assert r.status_code in allowed, (path, r.status_code, r.text[:500])
+        if r.status_code == 200 and r.headers["content-type"].startswith("application/json"):
+            r.json()
+    return len(paths) + len(records)
+
+
+@pytest.fixture
+def read_everything():
+    """``read_everything(api)``: every read route answers (see :func:`read_every_route`)."""
+    return read_every_route

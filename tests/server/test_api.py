@@ -138,20 +138,9 @@ def _call(client, route: APIRoute, headers: dict) -> int:
 def _api_routes(app) -> list[APIRoute]:
     """Every route under /api/v1, from the routers the app includes; checked against the
     published schema so that no route escapes the tests below."""
-    import importlib
+    from server.api.app import ROUTERS
 
-    modules = ["server.api.rater", "server.api.trainer", "server.api.operator", "server.api.admin"]
-    try:
-        importlib.import_module("server.api.admin_data")
-        modules.append("server.api.admin_data")
-    except ModuleNotFoundError:
-        pass
-    routes = [
-        r
-        for m in modules
-        for r in importlib.import_module(m).router.routes
-        if isinstance(r, APIRoute)
-    ]
+    routes = [r for router in ROUTERS for r in router.routes if isinstance(r, APIRoute)]
     published = {
         (method.upper(), path)
         for path, ops in app.openapi()["paths"].items()
@@ -306,16 +295,16 @@ def test_more_bad_requests_write_nothing(leased, snapshot):
                 content=b'{"query_id": 1,',
                 headers={**h, "content-type": "application/json"},
             ),
-            422,
-            "JSON",
+            400,
+            "not valid JSON",
         ),
         # not JSON at all
         (
             c.post(
                 f"{V}/judgements", content=b"label=1", headers={**h, "content-type": "text/plain"}
             ),
-            422,
-            "",
+            415,
+            "text/plain",
         ),
         # a closed query (judged by someone else; never assigned to h)
         (
@@ -650,7 +639,8 @@ def test_replay_without_a_store_directory_is_503(make_api, tmp_path):
     api = make_api(store_dir=tmp_path / "no-store-here")
     api.add_segments(1)
     r = api.client.get(f"{V}/segments/seg-0/records", headers=api.admin)
-    assert r.status_code == 503 and "no-store-here" in r.json()["detail"]
+    assert r.status_code == 503 and "segment store is not available" in r.json()["detail"]
+    assert "no-store-here" not in r.text and str(tmp_path) not in r.text  # no server paths
 
 
 def test_every_setting_is_documented():

@@ -16,11 +16,13 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
-from server import export
 from server.agreement import agreement_report
 from server.auth import create_rater
 from server.db import Database, upgrade
 from server.db.models import Judgement, Query, Segment
+from server.export.dataset import export_dataset
+from server.export.pseudonyms import pseudonym
+from server.export.tables import LABEL_CONVENTION
 from server.store import SegmentStore
 from server.store.synthetic import random_segment
 
@@ -171,7 +173,7 @@ def assert_segment_equal(got: dict, store: SegmentStore, fmt: str) -> None:
 
 @pytest.mark.parametrize("fmt", ["parquet", "jsonl"])
 def test_round_trip(ds, tmp_path, fmt):
-    summary = export.export_dataset(ds.db, ds.store.read, tmp_path / "out", fmt, salt=SALT)
+    summary = export_dataset(ds.db, ds.store.read, tmp_path / "out", fmt, salt=SALT)
     assert summary.n_judgements == len(JUDGEMENTS) and summary.n_pairs == 5
     assert summary.as_of_judgement_id == ds.judgements[-1]["id"]
     rows = read_rows(tmp_path / "out" / f"judgements.{fmt}", fmt)
@@ -198,7 +200,7 @@ def test_round_trip(ds, tmp_path, fmt):
     flat = {next(iter(p)) for p in pseudonyms.values()}
     assert len(flat) == 3
     rater_id = ds.raters["ann"][0]
-    assert next(iter(pseudonyms["ann"])) == export.pseudonym(rater_id, SALT)
+    assert next(iter(pseudonyms["ann"])) == pseudonym(rater_id, SALT)
     for name, (rid, _) in ds.raters.items():
         assert all(name not in p and p != str(rid) for p in flat)
 
@@ -223,7 +225,7 @@ def test_round_trip(ds, tmp_path, fmt):
     meta_text = (tmp_path / "out" / "metadata.json").read_text()
     assert SALT.decode() not in meta_text  # the salt never leaves the deployment
     meta = json.loads(meta_text)
-    assert meta["label_convention"] == export.LABEL_CONVENTION
+    assert meta["label_convention"] == LABEL_CONVENTION
     assert "1.0 = (1,0)" in meta["label_convention"] and "0.5" in meta["label_convention"]
     assert meta["n_judgements"] == len(JUDGEMENTS) and meta["n_pairs"] == 5
     assert meta["pseudonym"]["scope"] == "deployment"
@@ -235,7 +237,7 @@ def test_round_trip(ds, tmp_path, fmt):
     assert sorted(r["rater"] for r in meta["agreement"]["raters"]) == sorted(flat)
     if fmt == "parquet":
         schema_meta = pq.read_schema(tmp_path / "out" / "judgements.parquet").metadata
-        assert schema_meta[b"fapl.label_convention"].decode() == export.LABEL_CONVENTION
+        assert schema_meta[b"fapl.label_convention"].decode() == LABEL_CONVENTION
         embedded = json.loads(schema_meta[b"fapl.metadata"])
         assert embedded["as_of_judgement_id"] == summary.as_of_judgement_id
 
@@ -249,7 +251,7 @@ def test_load_dataset_offline(ds, tmp_path, monkeypatch):
     # case another test imported it before (no network either way).
     monkeypatch.setattr(datasets.config, "HF_DATASETS_OFFLINE", True)
     monkeypatch.setattr(datasets.config, "HF_HUB_OFFLINE", True)
-    export.export_dataset(ds.db, ds.store.read, tmp_path / "out", "parquet", salt=SALT)
+    export_dataset(ds.db, ds.store.read, tmp_path / "out", "parquet", salt=SALT)
     # One load per table: a multi-split load would force one schema on both files.
     j, p = (
         datasets.load_dataset(
@@ -273,8 +275,8 @@ def test_load_dataset_offline(ds, tmp_path, monkeypatch):
 
 def test_batches_and_snapshot(ds, tmp_path):
     # Small batches: the same rows, one Parquet row group per batch.
-    export.export_dataset(ds.db, ds.store.read, tmp_path / "big", "parquet", salt=SALT)
-    export.export_dataset(
+    export_dataset(ds.db, ds.store.read, tmp_path / "big", "parquet", salt=SALT)
+    export_dataset(
         ds.db,
         ds.store.read,
         tmp_path / "small",
@@ -290,9 +292,7 @@ def test_batches_and_snapshot(ds, tmp_path):
 
     # A snapshot cursor: judgements after it are left for the next export.
     cut = ds.judgements[4]["id"]
-    summary = export.export_dataset(
-        ds.db, ds.store.read, tmp_path / "cut", "jsonl", salt=SALT, as_of=cut
-    )
+    summary = export_dataset(ds.db, ds.store.read, tmp_path / "cut", "jsonl", salt=SALT, as_of=cut)
     rows = read_rows(tmp_path / "cut" / "judgements.jsonl", "jsonl")
     assert [r["judgement_id"] for r in rows] == [j["id"] for j in ds.judgements[:5]]
     pairs = read_rows(tmp_path / "cut" / "pairs.jsonl", "jsonl")
@@ -308,10 +308,10 @@ def test_pseudonym_salts(ds, tmp_path):
         return [r["rater"] for r in read_rows(out / "judgements.jsonl", "jsonl")]
 
     for name in ("s1", "s2"):
-        export.export_dataset(ds.db, ds.store.read, tmp_path / name, "jsonl", salt=SALT)
+        export_dataset(ds.db, ds.store.read, tmp_path / name, "jsonl", salt=SALT)
     assert raters(tmp_path / "s1") == raters(tmp_path / "s2")
     for name in ("r1", "r2"):
-        export.export_dataset(ds.db, ds.store.read, tmp_path / name, "jsonl")
+        export_dataset(ds.db, ds.store.read, tmp_path / name, "jsonl")
     r1, r2 = raters(tmp_path / "r1"), raters(tmp_path / "r2")
     assert set(r1).isdisjoint(r2)  # a fresh salt per export: not linkable
     assert len(set(r1)) == 3  # but stable within one export
@@ -320,7 +320,7 @@ def test_pseudonym_salts(ds, tmp_path):
         == "export"
     )
     with pytest.raises(ValueError, match="at least 16 bytes, got 10") as err:
-        export.pseudonym(1, b"too-short!")
+        pseudonym(1, b"too-short!")
     assert "too-short" not in str(err.value)  # a secret is never echoed
 
 
@@ -328,12 +328,12 @@ def test_bad_destination_and_format(ds, tmp_path):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("x")
     with pytest.raises(ValueError, match="not empty"):
-        export.export_dataset(ds.db, ds.store.read, tmp_path / "full", "jsonl")
+        export_dataset(ds.db, ds.store.read, tmp_path / "full", "jsonl")
     assert sorted(p.name for p in (tmp_path / "full").iterdir()) == ["keep.txt"]
     with pytest.raises(ValueError, match="format must be one of jsonl, parquet"):
-        export.export_dataset(ds.db, ds.store.read, tmp_path / "x", "csv")
+        export_dataset(ds.db, ds.store.read, tmp_path / "x", "csv")
     with pytest.raises(ValueError, match="batch_size"):
-        export.export_dataset(ds.db, ds.store.read, tmp_path / "y", "jsonl", batch_size=0)
+        export_dataset(ds.db, ds.store.read, tmp_path / "y", "jsonl", batch_size=0)
 
 
 def test_empty_database_exports_empty_files(db_url, tmp_path):
@@ -343,7 +343,7 @@ def test_empty_database_exports_empty_files(db_url, tmp_path):
         (tmp_path / "store").mkdir()
         store = SegmentStore(tmp_path / "store")
         for fmt in ("jsonl", "parquet"):
-            s = export.export_dataset(db, store.read, tmp_path / fmt, fmt)
+            s = export_dataset(db, store.read, tmp_path / fmt, fmt)
             assert (s.n_judgements, s.n_pairs, s.as_of_judgement_id) == (0, 0, 0)
             assert read_rows(tmp_path / fmt / f"judgements.{fmt}", fmt) == []
             meta = json.loads((tmp_path / fmt / "metadata.json").read_text())
@@ -362,7 +362,7 @@ def test_cli(ds, tmp_path, monkeypatch, capsys):
     assert main(argv) == 0
     assert f"exported {len(JUDGEMENTS)} judgements of 5 pairs" in capsys.readouterr().out
     rows = read_rows(tmp_path / "cli" / "judgements.jsonl", "jsonl")
-    assert rows[0]["rater"] == export.pseudonym(ds.raters["ann"][0], SALT)
+    assert rows[0]["rater"] == pseudonym(ds.raters["ann"][0], SALT)
     # The same destination again: refused with a message, exit code 1.
     assert main(argv) == 1
     assert "not empty" in capsys.readouterr().err
@@ -409,7 +409,7 @@ def test_admin_export_route(ds, admin_api, monkeypatch):
     as_of = int(r.headers["x-fapl-as-of-judgement-id"])
     lines = [json.loads(x) for x in r.text.splitlines()]
     assert [x["judgement_id"] for x in lines] == [j["id"] for j in ds.judgements]
-    assert lines[0]["rater"] == export.pseudonym(ds.raters["ann"][0], SALT)
+    assert lines[0]["rater"] == pseudonym(ds.raters["ann"][0], SALT)
     assert_segment_equal(lines[3]["segment_a"], ds.store, "jsonl")
 
     r = client.get(f"/api/v1/admin/export?format=parquet&as_of={as_of - 2}", headers=auth(admin))
@@ -424,7 +424,7 @@ def test_admin_export_route(ds, admin_api, monkeypatch):
     r = client.get(f"/api/v1/admin/export?table=metadata&as_of={as_of}", headers=auth(admin))
     meta = r.json()
     assert meta["n_judgements"] == len(JUDGEMENTS) and meta["as_of_judgement_id"] == as_of
-    assert meta["label_convention"] == export.LABEL_CONVENTION
+    assert meta["label_convention"] == LABEL_CONVENTION
 
     r = client.get("/api/v1/admin/export?format=csv", headers=auth(admin))
     assert r.status_code == 422

@@ -21,6 +21,7 @@ from sqlalchemy.exc import OperationalError
 
 from server import assignment, auth, registry
 from server.db.models import Judgement
+from server.judgements import read_after
 
 T0 = datetime(2026, 1, 1, 12, tzinfo=UTC)
 N_THREADS, N_QUERIES, K = 8, 24, 3
@@ -125,7 +126,7 @@ def test_concurrent_transactions_keep_every_guarantee(database):
             while True:
                 finished = done.is_set()  # read before the last poll: it sees everything
                 with database.read() as s:
-                    rows = registry.judgements_after(s, cursor, 1000, None)
+                    rows = read_after(s, cursor, 1000)
                 seen.extend(r.id for r in rows)
                 if rows:
                     cursor = rows[-1].id
