@@ -44,34 +44,12 @@ def judgement(j: JudgementRecord, created: bool) -> schemas.JudgementOut:
 
 
 def judgement_record(j: JudgementRecord) -> schemas.JudgementRecord:
-    """The operator's (trainer's) view: every field."""
-    return schemas.JudgementRecord(
-        id=j.id,
-        query_id=j.query_id,
-        rater_id=j.rater_id,
-        segment_a=j.segment_a,
-        segment_b=j.segment_b,
-        preference=j.preference,
-        display_order=j.display_order,
-        time_to_decide_ms=j.time_to_decide_ms,
-        is_gold=j.is_gold,
-        run_id=j.run_id,
-        created_at=j.created_at,
-    )
+    """The operator's (trainer's) view: every field of the record."""
+    return schemas.JudgementRecord.model_validate(j, from_attributes=True)
 
 
 def query(q: QueryState) -> schemas.QueryOut:
-    return schemas.QueryOut(
-        id=q.id,
-        segment_a=q.segment_a,
-        segment_b=q.segment_b,
-        priority=q.priority,
-        required_judgements=q.required_judgements,
-        status=q.status,
-        is_gold=q.is_gold,
-        run_id=q.run_id,
-        judgements=q.judgements,
-    )
+    return schemas.QueryOut.model_validate(q, from_attributes=True)
 
 
 def run_status(st: RunStatus) -> schemas.RunStatusOut:
