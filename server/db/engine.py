@@ -52,6 +52,7 @@ from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any, TypeVar
 
+from sqlalchemy import __version__ as sqlalchemy_version
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import URL, Connection, Dialect, Engine, make_url
 from sqlalchemy.exc import DBAPIError
@@ -622,6 +623,70 @@ def _resolve(jobs: list[WriteJob]) -> None:
 
 # -- prepared statements on the DB-API connection -----------------------------------------
 
+# What Prepared reads from SQLAlchemy beyond its documented API. SQLAlchemy is pinned to one
+# minor version (pyproject.toml); check_sqlalchemy_internals() verifies every one of these
+# for a dialect (the tests run it for SQLite and PostgreSQL, and Prepared before its first
+# compile on each dialect), so an upgrade that changes one fails loudly, naming it.
+SQLALCHEMY_INTERNALS = (
+    "SQLCompiler.binds: dict of bind name -> BindParameter",
+    "SQLCompiler.escaped_bind_names: mapping of bind names the dialect had to escape",
+    "SQLCompiler.positional / SQLCompiler.positiontup: the bind names in positional order",
+    "SQLCompiler.construct_params(values): the parameter dict of one execution",
+    "BindParameter.expanding / .literal_execute / .required: bool flags",
+    "Insert._returning: the RETURNING columns of an insert/update (non-empty when set)",
+    "Insert.returning_column_descriptions: [{'name': ..., 'type': ...}]",
+    "Dialect.loaded_dbapi: the DB-API module, with .Error",
+    "DBAPIError.instance(statement, params, orig, dbapi_base_err, dialect=...)",
+)
+_CHECKED_DIALECTS: set[str] = set()
+
+
+def check_sqlalchemy_internals(dialect: Dialect) -> None:
+    """Check every attribute in :data:`SQLALCHEMY_INTERNALS` on ``dialect``'s compiler and
+    statements; raise RuntimeError naming the first one that is missing or changed."""
+    from sqlalchemy import Column, Integer, MetaData, Table, bindparam, insert, select
+    from sqlalchemy.sql.elements import BindParameter
+
+    def fail(attribute: str, got: Any) -> None:
+        raise RuntimeError(
+            f"SQLAlchemy {sqlalchemy_version} changed {attribute} (got {got!r}), which "
+            "server.db.engine.Prepared relies on: adapt _Compiled or pin the SQLAlchemy "
+            "version it was written for (pyproject.toml)"
+        )
+
+    table = Table("t", MetaData(), Column("id", Integer, primary_key=True), Column("x", Integer))
+    query = select(table.c.id).where(table.c.x == bindparam("p_x", type_=Integer()))
+    compiled = query.compile(dialect=dialect)
+    binds = getattr(compiled, "binds", None)
+    if not isinstance(binds, dict) or not isinstance(binds.get("p_x"), BindParameter):
+        fail("SQLCompiler.binds", binds)
+    for flag in ("expanding", "literal_execute", "required"):
+        if not isinstance(getattr(binds["p_x"], flag, None), bool):
+            fail(f"BindParameter.{flag}", getattr(binds["p_x"], flag, None))
+    escaped = getattr(compiled, "escaped_bind_names", None)
+    if escaped is None or not hasattr(escaped, "items"):
+        fail("SQLCompiler.escaped_bind_names", escaped)
+    positional = getattr(compiled, "positional", None)
+    if not isinstance(positional, bool):
+        fail("SQLCompiler.positional", positional)
+    if positional and list(getattr(compiled, "positiontup", None) or ()) != ["p_x"]:
+        fail("SQLCompiler.positiontup", getattr(compiled, "positiontup", None))
+    construct = getattr(compiled, "construct_params", None)
+    params = construct({"p_x": 3}) if callable(construct) else None
+    if not isinstance(params, dict) or params.get("p_x") != 3:
+        fail("SQLCompiler.construct_params", params)
+    returning = insert(table).values(x=bindparam("p_x")).returning(table.c.id)
+    if not getattr(returning, "_returning", None):
+        fail("Insert._returning", getattr(returning, "_returning", None))
+    described = getattr(returning, "returning_column_descriptions", None)
+    if not described or not {"name", "type"} <= set(described[0]):
+        fail("Insert.returning_column_descriptions", described)
+    dbapi = getattr(dialect, "loaded_dbapi", None)
+    if dbapi is None or not isinstance(getattr(dbapi, "Error", None), type):
+        fail("Dialect.loaded_dbapi", dbapi)
+    if not callable(getattr(DBAPIError, "instance", None)):
+        fail("DBAPIError.instance", getattr(DBAPIError, "instance", None))
+
 
 class _Compiled:
     __slots__ = (
@@ -637,6 +702,9 @@ class _Compiled:
     )
 
     def __init__(self, statement: Any, dialect: Dialect) -> None:
+        if dialect.name not in _CHECKED_DIALECTS:
+            check_sqlalchemy_internals(dialect)
+            _CHECKED_DIALECTS.add(dialect.name)
         compiled = statement.compile(dialect=dialect)
         for name, bind in compiled.binds.items():
             if bind.expanding or bind.literal_execute:
