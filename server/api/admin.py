@@ -7,7 +7,7 @@ from fastapi import APIRouter, Response
 
 from server import auth
 from server.api import convert, respond, schemas
-from server.api.deps import AdminUser, Ctx, Cursor, PathId, StrictRoute, limit_param
+from server.api.deps import AdminUser, Ctx, Cursor, PathId, StrictRoute, limit_param, links
 from server.api.errors import ERROR_RESPONSES
 
 router = APIRouter(tags=["admin"], responses=ERROR_RESPONSES, route_class=StrictRoute)
@@ -29,7 +29,17 @@ def invite_url(public_url: str | None, token: str) -> str | None:
     "/raters",
     response_model=schemas.RaterCreated,
     status_code=201,
-    responses={409: {"model": schemas.ErrorBody}},
+    responses={
+        409: {"model": schemas.ErrorBody},
+        **links(
+            201,
+            DisableRater=(
+                "post",
+                "/raters/{rater_id}/disable",
+                {"rater_id": "$response.body#/rater/id"},
+            ),
+        ),
+    },
 )
 def create_rater(body: schemas.RaterIn, user: AdminUser, ctx: Ctx) -> Response:
     """Create an account; the answer holds its token, which is not stored and not shown again."""

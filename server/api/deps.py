@@ -61,6 +61,18 @@ Cursor = Annotated[int, Query(ge=0, le=schemas.INT32_MAX, description="cursor"),
 OptionalId = Annotated[int | None, Query(ge=1, le=schemas.INT32_MAX), schemas.Digits]
 
 
+def links(status: int, **targets: tuple[str, str, dict[str, str]]) -> dict[int, dict]:
+    """OpenAPI links of a route's ``status`` answer: ``name=(method, path, parameters)``
+    with ``path`` below :data:`API_PREFIX` and parameter values as runtime expressions
+    (``"$response.body#/id"``). Clients and schemathesis' stateful tests follow them from
+    what a route creates to the routes that read or change it."""
+    out = {}
+    for name, (method, path, parameters) in targets.items():
+        pointer = (API_PREFIX + path).replace("~", "~0").replace("/", "~1")
+        out[name] = {"operationRef": f"#/paths/{pointer}/{method}", "parameters": parameters}
+    return {status: {"links": out}}
+
+
 def limit_param(maximum: int) -> Any:
     """A page size in the query string, 1..``maximum``."""
     return Annotated[int, Query(ge=1, le=maximum), schemas.Digits]

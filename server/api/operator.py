@@ -7,7 +7,7 @@ from fastapi import APIRouter, Response
 
 from server import jobs
 from server.api import convert, respond, schemas
-from server.api.deps import Ctx, OperatorUser, PathId, StrictRoute, limit_param
+from server.api.deps import Ctx, OperatorUser, PathId, StrictRoute, limit_param, links
 from server.api.errors import ERROR_RESPONSES
 
 router = APIRouter(tags=["operator"], responses=ERROR_RESPONSES, route_class=StrictRoute)
@@ -15,7 +15,22 @@ router = APIRouter(tags=["operator"], responses=ERROR_RESPONSES, route_class=Str
 JobId = PathId
 
 
-@router.post("/jobs", response_model=schemas.Job, status_code=201)
+_JOB_ID = {"job_id": "$response.body#/id"}
+_RUN_ID = {"run_id": "$response.body#/id"}
+
+
+@router.post(
+    "/jobs",
+    response_model=schemas.Job,
+    status_code=201,
+    responses=links(
+        201,
+        GetJob=("get", "/jobs/{job_id}", _JOB_ID),
+        CancelJob=("post", "/jobs/{job_id}/cancel", _JOB_ID),
+        GetRunStatus=("get", "/runs/{run_id}/status", _RUN_ID),
+        ReportRunStatus=("post", "/runs/{run_id}/status", _RUN_ID),
+    ),
+)
 def create_job(body: schemas.JobIn, user: OperatorUser, ctx: Ctx) -> Response:
     """Queue a training job; a trainer worker claims it (POST /jobs/claim)."""
     now = ctx.clock()

@@ -10,7 +10,7 @@ from fastapi.responses import StreamingResponse
 
 from server import assignment
 from server.api import convert, respond, schemas
-from server.api.deps import Ctx, PathId, RaterUser, StrictRoute
+from server.api.deps import Ctx, PathId, RaterUser, StrictRoute, links
 from server.api.errors import ERROR_RESPONSES
 from server.api.replay import stream_segment
 
@@ -32,7 +32,18 @@ async def me(user: RaterUser) -> schemas.Me:
 # answer (respond.encode) before it returns, inside the transaction: see server.api.respond.
 
 
-@router.post("/pairs/next", response_model=schemas.NextPair)
+@router.post(
+    "/pairs/next",
+    response_model=schemas.NextPair,
+    responses=links(
+        200,
+        ReleasePair=(
+            "post",
+            "/pairs/{query_id}/release",
+            {"query_id": "$response.body#/pair/query_id"},
+        ),
+    ),
+)
 async def next_pair(user: RaterUser, ctx: Ctx) -> Response:
     """Lease the next pair to judge, or return the one you already hold.
 

@@ -7,7 +7,16 @@ from fastapi import APIRouter, Response
 
 from server import jobs, registry
 from server.api import convert, respond, schemas
-from server.api.deps import Ctx, Cursor, OperatorUser, OptionalId, PathId, StrictRoute, limit_param
+from server.api.deps import (
+    Ctx,
+    Cursor,
+    OperatorUser,
+    OptionalId,
+    PathId,
+    StrictRoute,
+    limit_param,
+    links,
+)
 from server.api.errors import ERROR_RESPONSES
 from server.judgements import read_after
 
@@ -33,7 +42,21 @@ def register_segments(body: schemas.SegmentsIn, user: OperatorUser, ctx: Ctx) ->
     return ctx.db.run_write(write)
 
 
-@router.post("/queries", response_model=schemas.QueriesOut, responses=CONFLICT)
+_FIRST_QUERY = {"query_id": "$response.body#/queries/0/id"}
+
+
+@router.post(
+    "/queries",
+    response_model=schemas.QueriesOut,
+    responses={
+        **CONFLICT,
+        **links(
+            200,
+            GetQuery=("get", "/queries/{query_id}", _FIRST_QUERY),
+            CancelQuery=("post", "/queries/{query_id}/cancel", _FIRST_QUERY),
+        ),
+    },
+)
 def register_queries(body: schemas.QueriesIn, user: OperatorUser, ctx: Ctx) -> Response:
     """Register pairs to be judged (all or none). A query with a known ``key`` is not
     registered again; its id is returned with ``created: false``."""
@@ -120,7 +143,15 @@ def report_status(
     return ctx.db.run_write(write)
 
 
-@router.post("/jobs/claim", response_model=schemas.JobClaim)
+@router.post(
+    "/jobs/claim",
+    response_model=schemas.JobClaim,
+    responses=links(
+        200,
+        GetJob=("get", "/jobs/{job_id}", {"job_id": "$response.body#/job/id"}),
+        ReportRunStatus=("post", "/runs/{run_id}/status", {"run_id": "$response.body#/job/id"}),
+    ),
+)
 def claim(body: schemas.ClaimIn, user: OperatorUser, ctx: Ctx) -> Response:
     """A trainer worker takes the oldest queued job (it becomes running), or null. If the
     answer cannot be built, the claim is rolled back: the job stays queued."""
