@@ -254,12 +254,30 @@ _CLAIM_BASE = (
     .limit(1)
     .with_for_update(skip_locked=True, of=Query)
 )
+_HeldQuery = aliased(Query, name="held_query")  # not the candidate Query of the claim
+_HOLDS_A_LEASE = (
+    select(Assignment.id)
+    .join(_HeldQuery, _HeldQuery.id == Assignment.query_id)
+    .where(
+        Assignment.rater_id == _RATER,
+        Assignment.state == "leased",
+        Assignment.expires_at > _NOW,
+        _HeldQuery.status == "open",  # as _LIVE_LEASE: a cancelled query's lease is no lease
+    )
+    .exists()
+)
 _CLAIM = {
     # SQLite: the one writer holds the database from the SELECT on; the first row stands.
     "sqlite": Prepared(_CLAIM_BASE),
-    # PostgreSQL: candidates found full on a re-count are stepped over (:p_tried).
+    # PostgreSQL: candidates found full on a re-count are stepped over (:p_tried). And
+    # nothing is claimed for a rater who holds a lease: the rater-state statement read
+    # their lease with the snapshot it took *before* its wait for their row lock, so a
+    # lease another process committed meanwhile is seen only here (a new statement).
     "postgresql": Prepared(
-        _CLAIM_BASE.where(Query.id != all_(bindparam("p_tried", type_=postgresql.ARRAY(Integer()))))
+        _CLAIM_BASE.where(
+            Query.id != all_(bindparam("p_tried", type_=postgresql.ARRAY(Integer()))),
+            ~_HOLDS_A_LEASE,
+        )
     ),
 }
 
@@ -591,6 +609,10 @@ def next_pair(
         lease = _lease_best(conn, dialect, rater_id, gold, now, expires)
         if lease is not None:
             return lease
+    if dialect == "postgresql":
+        # Nothing claimed: none left, or (see _CLAIM) a lease this rater was given by
+        # another process while this request waited for the rater's row lock.
+        return _live_lease(conn, rater_id, now)
     return None
 
 

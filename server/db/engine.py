@@ -681,9 +681,11 @@ def check_sqlalchemy_internals(dialect: Dialect) -> None:
     described = getattr(returning, "returning_column_descriptions", None)
     if not described or not {"name", "type"} <= set(described[0]):
         fail("Insert.returning_column_descriptions", described)
-    dbapi = getattr(dialect, "loaded_dbapi", None)
-    if dbapi is None or not isinstance(getattr(dbapi, "Error", None), type):
-        fail("Dialect.loaded_dbapi", dbapi)
+    if not hasattr(type(dialect), "loaded_dbapi"):
+        fail("Dialect.loaded_dbapi", None)
+    if dialect.dbapi is not None:  # a dialect made only to render SQL has none
+        if not isinstance(getattr(dialect.loaded_dbapi, "Error", None), type):
+            fail("Dialect.loaded_dbapi", dialect.loaded_dbapi)
     if not callable(getattr(DBAPIError, "instance", None)):
         fail("DBAPIError.instance", getattr(DBAPIError, "instance", None))
 

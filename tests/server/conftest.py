@@ -312,12 +312,17 @@ class Served:
 
 @contextmanager
 def fapl_serve(
-    db_url: str, tmp_path: Path, *extra: str, startup_timeout: float = 60
+    db_url: str,
+    tmp_path: Path,
+    *extra: str,
+    startup_timeout: float = 60,
+    admin_name: str = "root",
+    log_name: str = "serve.log",
 ) -> Iterator[Served]:
     """Start ``fapl serve`` (which migrates the database) on a free loopback port, then
     create an admin account in the database, as ``fapl raters add`` would (that command is
     tested in test_auth; a subprocess per test would only add start-up time)."""
-    log = tmp_path / "serve.log"
+    log = tmp_path / log_name
     store = tmp_path / "store"
     store.mkdir(exist_ok=True)
     with open(log, "w") as log_file:
@@ -362,7 +367,7 @@ def fapl_serve(
         db = Database(db_url)
         try:
             with db.write() as session:
-                _, token = auth.create_rater(session, "root", "admin", via="test")
+                _, token = auth.create_rater(session, admin_name, "admin", via="test")
         finally:
             db.dispose()
         yield Served(base_url=base_url, admin_token=token, process=proc, log=log)

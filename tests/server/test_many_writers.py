@@ -20,7 +20,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import OperationalError
 
 from server import assignment, auth, registry
-from server.db.models import Judgement
+from server.db.models import Assignment, Judgement
 from server.judgements import read_after
 
 T0 = datetime(2026, 1, 1, 12, tzinfo=UTC)
@@ -169,3 +169,53 @@ def test_concurrent_transactions_keep_every_guarantee(database):
     assert stored == sorted(acked) and dupes == []
     # The cursor never skipped a judgement that committed after a larger id was polled.
     assert seen == stored
+
+
+def test_one_lease_per_rater_when_two_processes_ask_at_once(database):
+    """A rater asks two servers for a pair at the same moment: the second request waits
+    for the rater's row lock while the first leases a pair and commits; it must then return
+    that lease, not lease a second pair. (On PostgreSQL the first statement's snapshot
+    predates the lock: the claim itself re-checks, see assignment._CLAIM.)"""
+    with database.write() as s:
+        admin = auth.create_rater(s, "root", "admin", via="test")[0].id
+        rater = auth.create_rater(s, "twice", "rater", via="test")[0].id
+        specs = [
+            registry.SegmentSpec(
+                id=f"o{i}", episode=0, source="policy", start_step=0, length=3, store_file="f"
+            )
+            for i in range(4)
+        ]
+        registry.register_segments(s, specs, actor_id=admin, now=T0)
+        registry.register_queries(
+            s,
+            [registry.QuerySpec("o0", "o1", required_judgements=3), registry.QuerySpec("o2", "o3")],
+            default_required=3,
+            actor_id=admin,
+            now=T0,
+        )
+    holding, leases, errors = threading.Event(), {}, []
+
+    def ask(name: str, hold: float) -> None:
+        try:
+            with database.write() as s:
+                leases[name] = assignment.next_pair(
+                    s, rater, now=T0, lease_seconds=600, gold_rate=0
+                )
+                holding.set()
+                time.sleep(hold)  # the transaction (and the rater's lock) stays open
+        except BaseException as exc:
+            errors.append(exc)
+
+    first = threading.Thread(target=ask, args=("first", 0.8))
+    second = threading.Thread(target=lambda: (holding.wait(), ask("second", 0)))
+    first.start()
+    second.start()
+    first.join()
+    second.join()
+    assert errors == []
+    assert leases["first"].query_id == leases["second"].query_id
+    with database.read() as s:
+        live = s.execute(
+            select(func.count()).select_from(Assignment).where(Assignment.rater_id == rater)
+        ).scalar_one()
+    assert live == 1
