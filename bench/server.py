@@ -25,12 +25,15 @@ next-pair and submit as the client measures them (request sent to response parse
 ``acknowledged`` (201 answers), ``stored`` (rows in the table), ``lost`` (acknowledged ids
 missing from the table), ``duplicated`` (extra rows for one (query, rater), or an id
 acknowledged twice as new), ``over_k`` (queries with more than K judgements), ``errors`` (by
-HTTP status), ``correct`` and ``targets_met``. Targets (issue 3): p99 submit <= 100 ms, >= 300 judgements/s on SQLite, zero
-lost or duplicated. The exit status is 1 if a judgement was lost, duplicated or stored
+HTTP status), ``correct`` and ``targets_met``. Targets: p99 submit <= 100 ms, >= 300
+judgements/s on SQLite (issue 3) and >= 500 on PostgreSQL (issue 8), zero lost or
+duplicated. ``--servers N`` runs N ``fapl serve`` processes on the one PostgreSQL database,
+each rater keeping to one of them. The exit status is 1 if a judgement was lost, duplicated or stored
 under the wrong (query, rater) -- missed speed targets only show in ``targets_met``.
 
-The clients run in this process, on the same 2 cores as the server: client CPU time is part
-of what limits the numbers (``client_cpu_s`` / ``server_cpu_s`` say how the time split).
+The clients run in this process, on the same cores as the server: client CPU time is part
+of what limits the numbers (``client_cpu_s`` / ``server_cpu_s`` / ``postgres_cpu_s`` say how
+the time split, ``total_cpu_ms_per_judgement`` what one judgement costs the machine).
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ sys.path.insert(0, str(REPO))  # run as `python bench/server.py` from a checkout
 
 DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 TARGET_P99_SUBMIT_MS = 100.0
-TARGET_SQLITE_JUDGEMENTS_PER_S = 300.0
+# Issue 3 (SQLite) and issue 8 (PostgreSQL, a first-class backend).
+TARGET_JUDGEMENTS_PER_S = {"sqlite": 300.0, "postgresql": 500.0}
 
 
 def log(msg: str) -> None:
@@ -161,6 +165,37 @@ class Served:
                 self.proc.kill()
                 self.proc.wait()
         self._log.close()
+
+
+def _fleet_cpu(fleet: list[Served]) -> float | None:
+    times = [f.cpu_seconds() for f in fleet]
+    return None if any(t is None for t in times) else sum(times)
+
+
+def postgres_cpu(db_url: str) -> dict[int, float]:
+    """CPU seconds (user + system) of each PostgreSQL backend connected to ``db_url``'s
+    database, by pid (Linux /proc; the server runs on this machine). Empty if unreadable."""
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    url = make_url(db_url)
+    dsn = url.set(drivername="postgresql").render_as_string(hide_password=False)
+    with psycopg.connect(dsn, autocommit=True) as conn:
+        pids = [
+            r[0]
+            for r in conn.execute(
+                "SELECT pid FROM pg_stat_activity WHERE datname = %s AND pid <> pg_backend_pid()",
+                (url.database,),
+            )
+        ]
+    out = {}
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[pid] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
 
 
 class PostgresDatabase:
@@ -348,8 +383,14 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
     admin = json.loads(
         run_fapl("raters", "add", "bench-admin", "--role", "admin", "--json", "--db", db_url).stdout
     )["token"]
-    served = Served(db_url, store, work / f"serve-{name}.log", args.serve_arg)
-    log(f"{name}: fapl serve at {served.base_url}")
+    if args.servers > 1 and name == "sqlite":
+        raise SystemExit("--servers > 1 is for PostgreSQL: a SQLite database has one server")
+    fleet = [
+        Served(db_url, store, work / f"serve-{name}-{i}.log", args.serve_arg)
+        for i in range(args.servers)
+    ]
+    served = fleet[0]
+    log(f"{name}: fapl serve at {', '.join(f.base_url for f in fleet)}")
     try:
         rng = np.random.default_rng(args.seed)
         scores = {s.segment_id: float(rng.normal()) for s in segments}
@@ -415,7 +456,7 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
             threading.Thread(
                 target=rater_loop,
                 args=(
-                    served.base_url,
+                    fleet[i % len(fleet)].base_url,  # each rater keeps to one server
                     token,
                     rid,
                     SyntheticRater(np.random.default_rng([args.seed, i]), scores),
@@ -432,7 +473,8 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
         ]
         for t in threads:
             t.start()
-        cpu_server0, cpu_client0 = served.cpu_seconds(), time.process_time()
+        pg_cpu0 = postgres_cpu(db_url) if name == "postgresql" else None
+        cpu_server0, cpu_client0 = _fleet_cpu(fleet), time.process_time()
         t0[0] = time.perf_counter()
         stop_at[0] = t0[0] + args.duration
         try:
@@ -443,10 +485,16 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
         for t in threads:
             t.join()
         elapsed = time.perf_counter() - t0[0]
-        cpu_server, cpu_client = served.cpu_seconds(), time.process_time() - cpu_client0
+        cpu_server, cpu_client = _fleet_cpu(fleet), time.process_time() - cpu_client0
         cpu_server = None if cpu_server is None or cpu_server0 is None else cpu_server - cpu_server0
+        cpu_pg = None
+        if pg_cpu0 is not None:
+            pg_cpu1 = postgres_cpu(db_url)
+            # Backends that started during the run count from zero.
+            cpu_pg = sum(t - pg_cpu0.get(pid, 0.0) for pid, t in pg_cpu1.items())
     finally:
-        served.stop()
+        for f in fleet:
+            f.stop()
 
     # -- count check, straight from the database ------------------------------------------
     engine = create_engine(db_url, poolclass=NullPool)
@@ -514,6 +562,14 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
         "server_cpu_ms_per_judgement": None
         if cpu_server is None or not acks
         else round(1e3 * cpu_server / len(acks), 2),
+        "servers": len(fleet),
+        # PostgreSQL's own work: the CPU time of its backends serving this database.
+        "postgres_cpu_s": None if cpu_pg is None else round(cpu_pg, 2),
+        # Server + PostgreSQL + clients, per acknowledged judgement: with this much CPU per
+        # judgement, ``cpus`` idle cores could sustain at most cpus / this judgements per ms.
+        "total_cpu_ms_per_judgement": None
+        if cpu_server is None or not acks
+        else round(1e3 * (cpu_server + (cpu_pg or 0.0) + cpu_client) / len(acks), 2),
         "client": args.client,
         "client_cpu_s": round(cpu_client, 2),
         # Other work on the machine slows both sides: the 1-minute load average at the end.
@@ -523,10 +579,10 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
         "targets_met": correct
         and p99_submit is not None
         and p99_submit <= TARGET_P99_SUBMIT_MS
-        and (name != "sqlite" or rate >= TARGET_SQLITE_JUDGEMENTS_PER_S),
+        and rate >= TARGET_JUDGEMENTS_PER_S[name],
         "targets": {
             "p99_submit_ms_max": TARGET_P99_SUBMIT_MS,
-            "judgements_per_s_min": TARGET_SQLITE_JUDGEMENTS_PER_S if name == "sqlite" else None,
+            "judgements_per_s_min": TARGET_JUDGEMENTS_PER_S[name],
             "lost": 0,
             "duplicated": 0,
         },
@@ -540,6 +596,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="PostgreSQL server to create the scratch database on "
                    f"[env FAPL_BENCH_POSTGRES_URL; default {DEFAULT_PG}]")  # fmt: skip
     p.add_argument("--raters", type=int, default=50)
+    p.add_argument(
+        "--servers",
+        type=int,
+        default=1,
+        help="fapl serve processes on the one database, raters spread over them (PostgreSQL only)",
+    )
     p.add_argument("--duration", type=float, default=15.0, help="seconds of labelling")
     p.add_argument("--warmup", type=float, default=2.0, help="seconds excluded from the rate")
     p.add_argument("--max-judgements", type=int, default=0, help="stop after ~N (0: no cap)")

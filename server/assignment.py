@@ -67,13 +67,15 @@ from sqlalchemy.engine import Connection
 from sqlalchemy.orm import Session, aliased
 from sqlalchemy.sql.elements import ColumnElement
 
-from server.db.engine import Prepared, WriteConnection
+from server.db.engine import BATCH_LOCK_KEY, Prepared, WriteConnection
 from server.db.models import Assignment, Judgement, Query, Rater, Segment, UTCDateTime
 from server.errors import Conflict, InvalidInput, NotFound
 from server.judgements import JudgementRecord
 
-# Arbitrary constant naming the "judgement ids commit in order" advisory lock (PostgreSQL).
-JUDGEMENT_ORDER_LOCK = 0x66AB_0001
+# The "judgement ids commit in order" advisory lock (PostgreSQL): the writer's batch lock,
+# which a batch already holds from its start (server.db.engine); taken here as well for
+# transactions outside the writer (Database.write(): the CLI, tests).
+JUDGEMENT_ORDER_LOCK = BATCH_LOCK_KEY
 # How many locked-but-full candidates to step over before giving up on one request.
 _MAX_CANDIDATES = 64
 

@@ -63,6 +63,13 @@ from server.settings import SQLITE_SYNCHRONOUS
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 # At most this many jobs share one commit (bounds the latency a batch adds).
 MAX_GROUP_COMMIT = 64
+# PostgreSQL: every batch of the writer first takes this transaction-level advisory lock, so
+# the batches of all server processes on one database take turns, as SQLite's one writer
+# does. Without it, two processes' batches deadlocked (one held the judgement-order lock of
+# server.assignment, the same key, while waiting for a row the other had locked for a lease)
+# and waited out PostgreSQL's deadlock_timeout (1 s) before one was retried.
+BATCH_LOCK_KEY = 0x66AB_0001
+BATCH_LOCK_SQL = f"SELECT pg_advisory_xact_lock({BATCH_LOCK_KEY})"
 # PostgreSQL errors that mean "run this again": deadlock_detected, serialization_failure.
 RETRYABLE_SQLSTATES = frozenset({"40P01", "40001"})
 MAX_RETRIES = 5
@@ -330,6 +337,8 @@ class Database:
                 session.begin(),
             ):
                 raw = session.connection().connection.driver_connection  # BEGIN now
+                if self.is_postgresql:
+                    raw.execute(BATCH_LOCK_SQL)
                 light = WriteConnection(self.engine.dialect, raw)
                 savepoint = _JobSavepoint(raw, self.dialect)
                 try:
@@ -683,9 +692,11 @@ def check_sqlalchemy_internals(dialect: Dialect) -> None:
         fail("Insert.returning_column_descriptions", described)
     if not hasattr(type(dialect), "loaded_dbapi"):
         fail("Dialect.loaded_dbapi", None)
-    if dialect.dbapi is not None:  # a dialect made only to render SQL has none
-        if not isinstance(getattr(dialect.loaded_dbapi, "Error", None), type):
-            fail("Dialect.loaded_dbapi", dialect.loaded_dbapi)
+    # (A dialect made only to render SQL has no DB-API.)
+    if dialect.dbapi is not None and not isinstance(
+        getattr(dialect.loaded_dbapi, "Error", None), type
+    ):
+        fail("Dialect.loaded_dbapi", dialect.loaded_dbapi)
     if not callable(getattr(DBAPIError, "instance", None)):
         fail("DBAPIError.instance", getattr(DBAPIError, "instance", None))
 
