@@ -354,3 +354,45 @@ def test_several_event_loops_share_one_database(database):
     assert _targets(database) == {f"e{k}:{i}" for k in range(4) for i in range(20)}
     if database.is_sqlite:
         assert len(database._loop_writers) == 1  # the closed loops' writers were let go
+
+
+_ADD_RATER = Prepared(
+    insert(Rater)
+    .values(
+        name=bindparam("p_name"),
+        role="rater",
+        token_hash=bindparam("p_hash"),
+        disabled=False,
+        created_at=bindparam("p_at", type_=UTCDateTime()),
+    )
+    .returning(Rater.id)
+)
+
+
+def test_a_statement_the_database_refuses_fails_only_its_job(database):
+    """A UNIQUE violation in one job of a batch: that job gets the IntegrityError, the jobs
+    before and after it in the same batch commit. On PostgreSQL the batch runs in pipeline
+    mode, so the error must be attributed to the statement that caused it and the
+    transaction must be recovered (ROLLBACK TO SAVEPOINT) for the jobs after it."""
+
+    def add_rater(name: str, digest: str):
+        def job(conn):
+            return _ADD_RATER.scalar(conn, {"p_name": name, "p_hash": digest, "p_at": _AT})
+
+        return job
+
+    async def main():
+        jobs = []
+        for i in range(30):
+            name = "dup" if i % 10 == 5 else f"u{i}"  # "dup" three times: two must fail
+            jobs.append(database.run_write_async(add_rater(name, f"h{i}"), orm=False))
+            jobs.append(database.run_write_async(_add(f"after{i}"), orm=False))
+        return await asyncio.gather(*jobs, return_exceptions=True)
+
+    results = asyncio.run(main())
+    failed = [r for r in results if isinstance(r, BaseException)]
+    assert len(failed) == 2 and all(isinstance(r, IntegrityError) for r in failed), failed
+    assert _targets(database) == {f"after{i}" for i in range(30)}
+    with database.read() as s:
+        names = sorted(s.scalars(select(Rater.name)))
+    assert names == sorted(["dup"] + [f"u{i}" for i in range(30) if i % 10 != 5])
