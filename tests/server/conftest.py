@@ -267,6 +267,47 @@ def api(make_api) -> Api:
     return make_api(gold_rate=0.0)
 
 
+def seed_over_http(
+    base_url: str, admin_token: str, *, n_queries: int, k: int, n_raters: int, prefix: str
+) -> list[str]:
+    """Through the HTTP API of a running server: register ``2 * n_queries`` segments and
+    ``n_queries`` pairs needing ``k`` judgements each (a few priority ties on purpose: the
+    order must still be deterministic), and create ``n_raters`` raters; returns their
+    tokens."""
+    import httpx
+
+    headers = {"Authorization": f"Bearer {admin_token}"}
+    with httpx.Client(base_url=base_url, headers=headers, timeout=30) as c:
+        segs = [
+            {
+                "id": f"{prefix}{i}",
+                "episode": i,
+                "source": "exploration",
+                "start_step": 0,
+                "length": 10,
+                "store_file": f"{prefix}.mcap",
+            }
+            for i in range(2 * n_queries)
+        ]
+        assert c.post("/api/v1/segments", json={"segments": segs}).status_code == 200
+        queries = [
+            {
+                "segment_a": f"{prefix}{2 * i}",
+                "segment_b": f"{prefix}{2 * i + 1}",
+                "required_judgements": k,
+                "priority": float(i % 7),
+            }
+            for i in range(n_queries)
+        ]
+        assert c.post("/api/v1/queries", json={"queries": queries}).status_code == 200
+        tokens = []
+        for i in range(n_raters):
+            r = c.post("/api/v1/raters", json={"name": f"{prefix}-rater-{i:02d}"})
+            assert r.status_code == 201, r.text
+            tokens.append(r.json()["token"])
+        return tokens
+
+
 # -- a real `fapl serve` subprocess -------------------------------------------------------
 
 

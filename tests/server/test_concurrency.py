@@ -9,6 +9,7 @@ from collections import Counter, defaultdict
 
 import httpx
 import numpy as np
+from conftest import seed_over_http
 from sqlalchemy import func, select
 
 from server.db import Database
@@ -25,36 +26,9 @@ def _auth(token: str) -> dict[str, str]:
 
 def _setup(base_url: str, admin_token: str) -> list[str]:
     """Register segments and queries and create the raters; returns their tokens."""
-    with httpx.Client(base_url=base_url, headers=_auth(admin_token), timeout=30) as c:
-        segs = [
-            {
-                "id": f"c{i}",
-                "episode": i,
-                "source": "exploration",
-                "start_step": 0,
-                "length": 10,
-                "store_file": "c.mcap",
-            }
-            for i in range(2 * N_QUERIES)
-        ]
-        assert c.post("/api/v1/segments", json={"segments": segs}).status_code == 200
-        # A few priority ties on purpose: the order must still be deterministic.
-        queries = [
-            {
-                "segment_a": f"c{2 * i}",
-                "segment_b": f"c{2 * i + 1}",
-                "required_judgements": K,
-                "priority": float(i % 7),
-            }
-            for i in range(N_QUERIES)
-        ]
-        assert c.post("/api/v1/queries", json={"queries": queries}).status_code == 200
-        tokens = []
-        for i in range(N_RATERS):
-            r = c.post("/api/v1/raters", json={"name": f"rater-{i:02d}"})
-            assert r.status_code == 201, r.text
-            tokens.append(r.json()["token"])
-        return tokens
+    return seed_over_http(
+        base_url, admin_token, n_queries=N_QUERIES, k=K, n_raters=N_RATERS, prefix="c"
+    )
 
 
 def test_concurrent_raters_against_fapl_serve(db_url, tmp_path, served):

@@ -46,6 +46,14 @@ def _run(code: str, *args: str) -> subprocess.CompletedProcess:
     )
 
 
+def _writer_left_a_stale_file(store_dir) -> object:
+    """A real writer killed before publishing, its file older than the grace period."""
+    assert _run(_WRITER_KILLED_BEFORE_PUBLISHING, str(store_dir / "lost.mcap")).returncode == 17
+    (left,) = store_dir.glob(".lost.mcap.*.tmp")
+    _age(left, STALE_TEMP_SECONDS + 1)
+    return left
+
+
 def _age(path, seconds: float) -> None:
     past = time.time() - seconds
     os.utime(path, (past, past))
@@ -83,9 +91,7 @@ def _dead_pid() -> int:
 def test_the_service_start_sweeps_the_store_and_the_export_scratch(make_api, tmp_path):
     store_dir, scratch = tmp_path / "store", tmp_path / "scratch"
     store_dir.mkdir()
-    assert _run(_WRITER_KILLED_BEFORE_PUBLISHING, str(store_dir / "lost.mcap")).returncode == 17
-    (writer_left,) = store_dir.glob(".lost.mcap.*.tmp")
-    _age(writer_left, STALE_TEMP_SECONDS + 1)
+    writer_left = _writer_left_a_stale_file(store_dir)
     assert _run(_EXPORT_KILLED_MID_WRITE, str(scratch)).returncode == 9
     (export_left,) = scratch.iterdir()
     assert (export_left / "table.parquet").exists()
@@ -107,9 +113,7 @@ def test_the_service_start_sweeps_the_store_and_the_export_scratch(make_api, tmp
 def test_fapl_serve_sweeps_on_start(db_url, tmp_path, served):
     store_dir, scratch = tmp_path / "store", tmp_path / "scratch"
     store_dir.mkdir()
-    assert _run(_WRITER_KILLED_BEFORE_PUBLISHING, str(store_dir / "lost.mcap")).returncode == 17
-    (writer_left,) = store_dir.glob(".lost.mcap.*.tmp")
-    _age(writer_left, STALE_TEMP_SECONDS + 1)
+    writer_left = _writer_left_a_stale_file(store_dir)
     assert _run(_EXPORT_KILLED_MID_WRITE, str(scratch)).returncode == 9
     with served(db_url, tmp_path, "--export-tmp-dir", str(scratch)) as srv:
         assert httpx.get(f"{srv.base_url}/healthz").status_code == 200  # started up

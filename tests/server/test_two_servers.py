@@ -17,6 +17,7 @@ from collections import Counter, defaultdict
 import httpx
 import numpy as np
 import pytest
+from conftest import seed_over_http
 from sqlalchemy import func, select
 
 from server.db import Database
@@ -40,34 +41,9 @@ def test_two_servers_on_one_postgresql_keep_every_guarantee(postgres_schema, tmp
         served(url, tmp_path, "--gold-rate", "0", admin_name="root-2", log_name="b.log") as b,
     ):
         bases = [a.base_url, b.base_url]
-        with httpx.Client(base_url=a.base_url, headers=_auth(a.admin_token), timeout=30) as c:
-            segs = [
-                {
-                    "id": f"t{i}",
-                    "episode": i,
-                    "source": "exploration",
-                    "start_step": 0,
-                    "length": 10,
-                    "store_file": "t.mcap",
-                }
-                for i in range(2 * N_QUERIES)
-            ]
-            assert c.post("/api/v1/segments", json={"segments": segs}).status_code == 200
-            queries = [
-                {
-                    "segment_a": f"t{2 * i}",
-                    "segment_b": f"t{2 * i + 1}",
-                    "required_judgements": K,
-                    "priority": float(i % 5),
-                }
-                for i in range(N_QUERIES)
-            ]
-            assert c.post("/api/v1/queries", json={"queries": queries}).status_code == 200
-            tokens = []
-            for i in range(N_RATERS + 1):
-                r = c.post("/api/v1/raters", json={"name": f"two-{i:02d}"})
-                assert r.status_code == 201, r.text
-                tokens.append(r.json()["token"])
+        tokens = seed_over_http(
+            a.base_url, a.admin_token, n_queries=N_QUERIES, k=K, n_raters=N_RATERS + 1, prefix="t"
+        )
         clicker = tokens.pop()
 
         start = threading.Barrier(N_RATERS + 8)
