@@ -31,6 +31,30 @@ radians, velocities in m/s, arena frame)::
 
 States are those at the start of the step (before the action is applied); ``events`` and
 ``reward`` are what the step produced.
+
+The rater view
+--------------
+A rater is shown what a person watching the replay sees, and nothing the trainer computes
+(no reward, return, distance measure or outcome score that could bias a judgement).
+:meth:`StepRecord.rater_view` gives a :class:`RaterStep`, whose JSON form
+(``RaterStep.to_json()``; what ``GET /api/v1/segments/{id}/records`` sends a rater) is::
+
+    {
+      "step": 12, "t": 3.0,
+      "robot": {"position": [px, py], "radius": 0.3, "heading": 1.57,
+                "fov": 1.5708,          # full field-of-view angle, centred on the heading
+                "goal": [gx, gy]},
+      "humans": {"position": [[x, y], ...], "radius": [r, ...], "heading": [b, ...],
+                 "visible": [true, ...]},
+      "events": {"collision": false,    # the robot touches a human during this step
+                 "discomfort": true,    # a human is inside the robot's comfort zone
+                 "goal": false}         # the robot reaches its goal during this step
+    }
+
+Everything in it can be seen in the drawing: positions, headings, the field-of-view wedge,
+the goal, and the moments the robot touches a human, gets too close to one, or arrives.
+Left out: velocities and the action (the drawing shows motion, not the policy's output),
+``reward``, ``min_distance`` and ``timeout``.
 """
 
 from __future__ import annotations
@@ -39,7 +63,26 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["RobotState", "HumansState", "StepEvents", "StepRecord"]
+__all__ = [
+    "RobotState",
+    "HumansState",
+    "StepEvents",
+    "StepRecord",
+    "RaterStep",
+    "DEFAULT_FOV",
+    "RATER_KEYS",
+]
+
+#: The paper's field of view (90 deg), the rater view's default when the caller knows no other.
+DEFAULT_FOV = math.pi / 2
+
+#: The keys of a rater view's JSON form, per level: what a rater may be sent, and only that.
+RATER_KEYS = {
+    "": ("step", "t", "robot", "humans", "events"),
+    "robot": ("position", "radius", "heading", "fov", "goal"),
+    "humans": ("position", "radius", "heading", "visible"),
+    "events": ("collision", "discomfort", "goal"),
+}
 
 
 def _pair(name: str, value: Any) -> tuple[float, float]:
@@ -272,3 +315,143 @@ class StepRecord:
             )
         except KeyError as exc:
             raise ValueError(f"step record is missing field {exc.args[0]!r}") from None
+
+    def rater_view(self, fov: float = DEFAULT_FOV) -> RaterStep:
+        """What a person watching this step sees (module docstring, "The rater view").
+
+        ``fov``: the robot's full field-of-view angle in rad (the record does not carry it;
+        the paper's 90 deg by default).
+        """
+        return RaterStep(
+            step=self.step,
+            t=self.t,
+            robot_position=self.robot.position,
+            robot_radius=self.robot.radius,
+            robot_heading=self.robot.heading,
+            fov=fov,
+            goal=self.robot.goal,
+            human_position=self.humans.position,
+            human_radius=self.humans.radius,
+            human_heading=self.humans.heading,
+            human_visible=self.humans.visible,
+            collision=self.events.collision,
+            discomfort=self.events.discomfort,
+            reached_goal=self.events.goal,
+        )
+
+
+@dataclass(frozen=True)
+class RaterStep:
+    """One step as a rater sees it in the replay (module docstring, "The rater view").
+
+    Lengths in m, angles in rad, arena frame; ``fov`` is the full field-of-view angle.
+    """
+
+    step: int
+    t: float
+    robot_position: tuple[float, float]
+    robot_radius: float
+    robot_heading: float
+    fov: float
+    goal: tuple[float, float]
+    human_position: tuple[tuple[float, float], ...]
+    human_radius: tuple[float, ...]
+    human_heading: tuple[float, ...]
+    human_visible: tuple[bool, ...]
+    collision: bool = False
+    discomfort: bool = False
+    reached_goal: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.step, bool) or not isinstance(self.step, int) or self.step < 0:
+            raise ValueError(f"step must be a non-negative int, got {self.step!r}")
+        object.__setattr__(self, "t", _finite("t", self.t))
+        object.__setattr__(self, "robot_position", _pair("robot.position", self.robot_position))
+        object.__setattr__(self, "goal", _pair("robot.goal", self.goal))
+        for name in ("robot_radius", "robot_heading", "fov"):
+            object.__setattr__(self, name, _finite(name.replace("_", ".", 1), getattr(self, name)))
+        if self.robot_radius <= 0:
+            raise ValueError(f"robot.radius must be > 0, got {self.robot_radius}")
+        if not 0 < self.fov <= 2 * math.pi + 1e-9:
+            raise ValueError(f"robot.fov must be in (0, 2 pi] rad, got {self.fov}")
+        # The humans' columns are validated exactly as a full record's are.
+        humans = HumansState(
+            position=self.human_position,
+            velocity=[(0.0, 0.0)] * len(tuple(self.human_position)),
+            radius=self.human_radius,
+            heading=self.human_heading,
+            visible=self.human_visible,
+        )
+        object.__setattr__(self, "human_position", humans.position)
+        object.__setattr__(self, "human_radius", humans.radius)
+        object.__setattr__(self, "human_heading", humans.heading)
+        object.__setattr__(self, "human_visible", humans.visible)
+        for name in ("collision", "discomfort", "reached_goal"):
+            object.__setattr__(self, name, bool(getattr(self, name)))
+
+    def __len__(self) -> int:
+        """The number of humans."""
+        return len(self.human_position)
+
+    def to_json(self) -> dict[str, Any]:
+        """The documented JSON form (module docstring): exactly the keys of ``RATER_KEYS``."""
+        return {
+            "step": self.step,
+            "t": self.t,
+            "robot": {
+                "position": list(self.robot_position),
+                "radius": self.robot_radius,
+                "heading": self.robot_heading,
+                "fov": self.fov,
+                "goal": list(self.goal),
+            },
+            "humans": {
+                "position": [list(p) for p in self.human_position],
+                "radius": list(self.human_radius),
+                "heading": list(self.human_heading),
+                "visible": list(self.human_visible),
+            },
+            "events": {
+                "collision": self.collision,
+                "discomfort": self.discomfort,
+                "goal": self.reached_goal,
+            },
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> RaterStep:
+        """Inverse of :meth:`to_json`; raises ValueError naming what is missing or malformed.
+
+        A full record's JSON (``StepRecord.to_json()``) is not accepted: its extra fields
+        are named, so a client cannot mistake one for the other.
+        """
+        if not isinstance(d, dict):
+            raise ValueError(f"a rater step must be a JSON object, got {type(d).__name__}")
+        for level, keys in RATER_KEYS.items():
+            part = d if not level else d.get(level)
+            if not isinstance(part, dict):
+                raise ValueError(f"rater step field {level!r} must be an object, got {part!r}")
+            missing = [k for k in keys if k not in part]
+            extra = sorted(set(part) - set(keys))
+            where = f" in {level!r}" if level else ""
+            if missing:
+                raise ValueError(f"rater step is missing {', '.join(missing)}{where}")
+            if extra:
+                raise ValueError(f"rater step has unexpected field(s) {extra}{where}")
+        r, h, e = d["robot"], d["humans"], d["events"]
+        return cls(
+            step=d["step"],
+            t=d["t"],
+            robot_position=r["position"],
+            robot_radius=r["radius"],
+            robot_heading=r["heading"],
+            fov=r["fov"],
+            goal=r["goal"],
+            human_position=h["position"],
+            human_radius=h["radius"],
+            human_heading=h["heading"],
+            human_visible=h["visible"],
+            collision=e["collision"],
+            discomfort=e["discomfort"],
+            reached_goal=e["goal"],
+        )

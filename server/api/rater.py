@@ -5,14 +5,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Response
+from fastapi import APIRouter, Path, Query, Response
 from fastapi.responses import StreamingResponse
 
 from server import assignment
 from server.api import convert, respond, schemas
 from server.api.deps import Ctx, PathId, RaterUser, StrictRoute, links
 from server.api.errors import ERROR_RESPONSES
-from server.api.replay import stream_segment
+from server.api.replay import View, stream_segment, view_for
 
 router = APIRouter(tags=["rater"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
@@ -126,10 +126,25 @@ def progress(user: RaterUser, ctx: Ctx) -> schemas.Progress:
             "description": "the segment's step records, one JSON object per line",
             "content": {"application/x-ndjson": {}},
         },
+        403: {"model": schemas.ErrorBody, "description": "view=full asked by a rater"},
         404: {"model": schemas.ErrorBody, "description": "no such segment"},
         503: {"model": schemas.ErrorBody, "description": "the segment store is unavailable"},
     },
 )
-def segment_records(segment_id: SegmentIdPath, user: RaterUser, ctx: Ctx) -> StreamingResponse:
-    """Stream a registered segment's per-step records (JSON lines) from the segment store."""
-    return stream_segment(ctx, segment_id)
+def segment_records(
+    segment_id: SegmentIdPath,
+    user: RaterUser,
+    ctx: Ctx,
+    view: Annotated[
+        View | None,
+        Query(
+            description="rater: what the replay shows (positions, headings, field of view, "
+            "goal, collisions; no rewards or scores), the only view raters get; full: the "
+            "trainer's whole record (operator role). Default: rater for raters, full for "
+            "operators and admins."
+        ),
+    ] = None,
+) -> StreamingResponse:
+    """Stream a registered segment's steps (JSON lines) from the segment store, in the
+    view the caller may see (docs/server.md, "Replay records")."""
+    return stream_segment(ctx, segment_id, view_for(user, view))

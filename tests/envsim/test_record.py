@@ -97,3 +97,63 @@ def test_records_are_frozen():
     )
     with pytest.raises(AttributeError):
         rec.step = 3  # type: ignore[misc]
+
+
+# -- the rater view ------------------------------------------------------------------------
+
+
+def _keys(d: dict, prefix: str = "") -> set[str]:
+    out = set()
+    for k, v in d.items():
+        out.add(prefix + k)
+        if isinstance(v, dict):
+            out |= _keys(v, prefix + k + ".")
+    return out
+
+
+@given(records(), st.floats(min_value=0.1, max_value=2 * math.pi))
+def test_rater_view_carries_what_the_replay_shows_and_nothing_else(record, fov):
+    from envsim.record import RATER_KEYS, RaterStep
+
+    view = record.rater_view(fov=fov)
+    d = json.loads(json.dumps(view.to_json(), allow_nan=False))
+    allowed = {k for k in RATER_KEYS[""]} | {
+        f"{level}.{k}" for level, keys in RATER_KEYS.items() if level for k in keys
+    }
+    assert _keys(d) == allowed
+    for hidden in ("reward", "action", "events.min_distance", "events.timeout"):
+        assert hidden not in _keys(d)
+    assert "velocity" not in json.dumps(d)
+    # What is there is the record's own geometry, exactly.
+    assert d["robot"]["position"] == list(record.robot.position)
+    assert d["robot"]["heading"] == record.robot.heading and d["robot"]["fov"] == fov
+    assert d["robot"]["goal"] == list(record.robot.goal)
+    assert d["humans"]["position"] == [list(p) for p in record.humans.position]
+    assert d["humans"]["visible"] == list(record.humans.visible)
+    assert d["events"] == {
+        "collision": record.events.collision,
+        "discomfort": record.events.discomfort,
+        "goal": record.events.goal,
+    }
+    assert RaterStep.from_json(d) == view
+
+
+def test_rater_view_refuses_a_full_record_and_names_the_extra_fields():
+    from envsim.record import RaterStep
+
+    rec = StepRecord(
+        step=0,
+        t=0.0,
+        robot=RobotState((0, 0), (0, 0), 0.3, 0.0, (1, 1), 1.0),
+        humans=HumansState([(1, 0)], [(0, 0)], [0.3], [0.0], [True]),
+        action=(0, 0),
+        reward=-0.25,
+    )
+    with pytest.raises(ValueError, match="unexpected field"):
+        RaterStep.from_json(rec.to_json())
+    bad = rec.rater_view().to_json()
+    del bad["robot"]["fov"]
+    with pytest.raises(ValueError, match="missing fov in 'robot'"):
+        RaterStep.from_json(bad)
+    with pytest.raises(ValueError, match="fov"):
+        rec.rater_view(fov=0.0)

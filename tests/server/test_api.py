@@ -625,8 +625,22 @@ def test_replay_streams_the_stored_records(make_api, tmp_path):
     r = api.client.get(url, headers=h)
     assert r.status_code == 200 and r.headers["content-type"] == "application/x-ndjson"
     lines = [json.loads(line) for line in r.text.splitlines()]
-    assert lines == [rec.to_json() for rec in seg.records]
+    # A rater gets the rater view: what the replay draws, never a reward or score.
+    assert lines == [rec.rater_view().to_json() for rec in seg.records]
+    assert r.headers["x-segment-view"] == "rater"
+    assert "reward" not in r.text and "min_distance" not in r.text and "action" not in r.text
     assert int(r.headers["x-segment-length"]) == 12 == pair["segment_a"]["length"]
+    assert api.client.get(url + "?view=rater", headers=h).text == r.text
+    refused = api.client.get(url + "?view=full", headers=h)
+    assert refused.status_code == 403 and "operator" in refused.json()["detail"]
+    # Operators and admins (the trainer) still read the whole record, by default.
+    full = api.client.get(url, headers=api.admin)
+    assert full.headers["x-segment-view"] == "full"
+    assert [json.loads(x) for x in full.text.splitlines()] == [rec.to_json() for rec in seg.records]
+    op = api.add_rater("op", role="operator")
+    as_rater = api.client.get(url + "?view=rater", headers=op)
+    assert as_rater.text == r.text
+    assert api.client.get(url + "?view=everything", headers=op).status_code == 422
 
     missing = api.client.get(pair["segment_b"]["replay_url"], headers=h)
     assert missing.status_code == 404 and "registered-not-stored" in missing.json()["detail"]
