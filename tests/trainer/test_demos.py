@@ -196,3 +196,32 @@ def test_segment_store_demonstrations_are_loaded(demos, tmp_path):
     assert [b.steps for b in back] == [d.steps for d in demos[:3]]
     assert [b.final for b in back] == [d.final for d in demos[:3]]
     assert {b.who for b in back} == {"alice"} and {b.run for b in back} == {"teleop"}
+
+
+def test_the_format_lives_in_envsim_and_trainer_demos_re_exports_it():
+    import envsim.demonstration as fmt
+    import server.store.demos as stored
+    import trainer.demos as td
+
+    for name in ("Demonstration", "FinalState", "records_of_step", "final_state_of"):
+        assert getattr(td, name) is getattr(fmt, name)
+    assert td.read_jsonl is fmt.read_jsonl and td.write_jsonl is fmt.write_jsonl
+    assert td.read_store is stored.read_store
+
+
+def test_a_demonstration_round_trips_through_json_and_the_store(tmp_path):
+    from envsim.demonstration import Demonstration
+    from server.store import SegmentStore
+    from server.store.demos import demonstration_segments
+    from trainer.expert import generate_demonstrations
+
+    demo = generate_demonstrations(1, humans=3, seed=4)[0]
+    back = Demonstration.from_json(json.loads(json.dumps(demo.to_json())))
+    assert back == demo
+    with pytest.raises(ValueError, match="unknown demonstration field"):
+        Demonstration.from_json({**demo.to_json(), "reward_total": 1.0})
+    store = SegmentStore(tmp_path / "store", create=True)
+    store.write_segments(demonstration_segments(demo))
+    (loaded,) = load_demonstrations(tmp_path / "store")
+    assert loaded.steps == demo.steps and loaded.final == demo.final
+    assert (loaded.run, loaded.episode, loaded.who) == (demo.run, demo.episode, demo.who)
