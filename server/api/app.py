@@ -14,7 +14,7 @@ from datetime import datetime
 
 from fastapi import FastAPI
 
-from server.api import admin, admin_data, home, operator, rater, runs
+from server.api import admin, admin_data, demonstrations, home, operator, rater, runs
 from server.api.deps import API_PREFIX, AppContext, StrictRoute
 from server.api.errors import install_error_handlers
 from server.api.middleware import BodySizeLimit
@@ -29,7 +29,14 @@ log = logging.getLogger(__name__)
 
 # Every router of the API, in the order the schema lists them: a plain list, so that a
 # renamed or missing module fails loudly here instead of silently dropping its routes.
-ROUTERS = (rater.router, runs.router, operator.router, admin.router, admin_data.router)
+ROUTERS = (
+    rater.router,
+    demonstrations.router,
+    runs.router,
+    operator.router,
+    admin.router,
+    admin_data.router,
+)
 
 
 def create_app(

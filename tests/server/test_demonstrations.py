@@ -1,0 +1,64 @@
+"""POST /demonstrations: a tele-op episode becomes expert segments the trainer loads."""
+
+from __future__ import annotations
+
+import pytest
+from sqlalchemy import select
+
+from server.db.models import Segment as SegmentRow
+
+V = "/api/v1"
+
+
+@pytest.fixture(scope="module")
+def demo():
+    from trainer.expert import generate_demonstrations
+
+    return generate_demonstrations(1, humans=3, seed=11)[0]
+
+
+def test_an_uploaded_episode_is_stored_as_expert_experience(make_api, tmp_path, demo, snapshot):
+    from trainer.demos import load_demonstrations
+
+    api = make_api(gold_rate=0.0, store_dir=tmp_path / "store")
+    (tmp_path / "store").mkdir()
+    h = api.add_rater("driver")
+    body = {k: v for k, v in demo.to_json().items() if k in ("steps", "final", "preset")}
+    r = api.client.post(f"{V}/demonstrations", json=body, headers=h)
+    assert r.status_code == 201, r.text
+    out = r.json()
+    assert out["created"] and out["steps"] == len(demo) and out["outcome"] == demo.outcome
+    (loaded,) = load_demonstrations(tmp_path / "store")
+    assert loaded.steps == demo.steps and loaded.final == demo.final
+    assert loaded.who == "driver" and loaded.run == out["run"] and loaded.source == "expert"
+    with api.database.read() as session:
+        rows = session.scalars(select(SegmentRow).where(SegmentRow.id.in_(out["segments"])))
+        assert {row.source for row in rows} == {"expert"}
+    # A retried upload stores nothing new.
+    before = snapshot(api.database)
+    again = api.client.post(f"{V}/demonstrations", json=body, headers=h)
+    assert again.status_code == 200 and again.json()["created"] is False
+    assert again.json()["segments"] == out["segments"]
+    assert snapshot(api.database) == before
+    assert len(load_demonstrations(tmp_path / "store")) == 1
+
+
+def test_a_malformed_episode_is_refused_and_nothing_is_written(make_api, tmp_path, demo, snapshot):
+    api = make_api(gold_rate=0.0, store_dir=tmp_path / "store")
+    (tmp_path / "store").mkdir()
+    h = api.add_rater("driver")
+    steps = [s for s in demo.to_json()["steps"]]
+    gap = {"steps": [steps[0], steps[2]]}
+    before = snapshot(api.database)
+    r = api.client.post(f"{V}/demonstrations", json=gap, headers=h)
+    assert r.status_code == 422 and "consecutive" in r.json()["detail"]
+    bad = {"steps": [{**steps[0], "robot": {"position": [0, 0]}}]}
+    r = api.client.post(f"{V}/demonstrations", json=bad, headers=h)
+    assert r.status_code == 422 and "steps[0]" in r.json()["detail"]
+    r = api.client.post(
+        f"{V}/demonstrations", json={"steps": steps, "who": "someone else"}, headers=h
+    )
+    assert r.status_code == 422
+    assert api.client.post(f"{V}/demonstrations", json={"steps": steps}).status_code == 401
+    assert snapshot(api.database) == before
+    assert not list((tmp_path / "store").glob("*.mcap"))
