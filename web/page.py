@@ -1,0 +1,101 @@
+"""viser's own page, served with one small script of ours added to its ``<head>``.
+
+The script does two things viser's client cannot be asked to do:
+
+1. **The invite token.** An invite link is ``http://UI/#token=fapl_...``: the token rides in
+   the URL fragment, which browsers never send to a server (it stays out of access logs).
+   The script moves it into the page's localStorage, under the name viser's
+   ``client.local_storage`` reads (viser prefixes every key it manages with
+   ``viser-user:``), and removes it from the address bar. On a reload the token is still
+   in localStorage, so the session resumes; a new invite link replaces it.
+2. **No stray activation.** After a mouse click on a button, the button keeps the keyboard
+   focus, and the space bar (our play/pause hotkey) would click it again. The script
+   takes the focus off a clicked button, so keys only ever mean their hotkeys.
+
+Everything else is viser's client exactly as its wheel ships it (one self-contained
+``index.html``, which loads nothing from outside the machine).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import threading
+from pathlib import Path
+
+import viser
+import viser.infra
+
+__all__ = ["TOKEN_KEY", "VISER_STORAGE_PREFIX", "patched_index", "make_viser_server"]
+
+#: The localStorage key (as ``client.local_storage`` names it) holding the rater's token.
+TOKEN_KEY = "fapl-token"
+#: viser's client stores ``local_storage`` keys under this prefix (its MessageHandler.tsx).
+VISER_STORAGE_PREFIX = "viser-user:"
+
+_SCRIPT = """<script>
+(function () {
+  var m = /(?:^#|&)token=([^&]+)/.exec(window.location.hash);
+  if (m) {
+    try { localStorage.setItem(KEY, decodeURIComponent(m[1])); } catch (e) {}
+    history.replaceState(null, "", window.location.pathname + window.location.search);
+  }
+  document.addEventListener("click", function (e) {
+    var b = e.target && e.target.closest ? e.target.closest("button") : null;
+    if (b) { b.blur(); }
+  }, true);
+})();
+</script>"""
+SCRIPT = _SCRIPT.replace("KEY", json.dumps(VISER_STORAGE_PREFIX + TOKEN_KEY))
+
+_lock = threading.Lock()
+
+
+def stock_index() -> Path:
+    """The ``index.html`` viser's wheel ships (its whole client, self-contained)."""
+    return Path(viser.__file__).resolve().parent / "client" / "build" / "index.html"
+
+
+def patched_index(source: Path | None = None) -> bytes:
+    """viser's page with :data:`SCRIPT` as the first element of its ``<head>``.
+
+    Raises RuntimeError naming the file when the page has no ``<head>`` (a viser upgrade
+    changed its client): the token and focus handling would silently stop working.
+    """
+    path = source or stock_index()
+    html = path.read_bytes()
+    marker = b"<head>"
+    if marker not in html:
+        raise RuntimeError(f"{path}: no <head> to add fapl's script to (viser's page changed)")
+    return html.replace(marker, marker + SCRIPT.encode(), 1)
+
+
+def make_viser_server(
+    host: str, port: int, *, label: str, verbose: bool = False
+) -> viser.ViserServer:
+    """A ViserServer on ``host:port`` that serves :func:`patched_index` as its page.
+
+    viser serves its page from the directory given to its websocket server; we hand it a
+    private directory holding the patched copy. viser moves to the next free port when
+    ``port`` is taken: this raises OSError instead (``port`` 0 picks any free one).
+    """
+    root = Path(tempfile.mkdtemp(prefix="fapl-web-"))
+    (root / "index.html").write_bytes(patched_index())
+    original = viser.infra.WebsockServer
+
+    class _PageServer(original):  # type: ignore[misc, valid-type]
+        def __init__(self, *args, **kwargs):
+            kwargs["http_server_root"] = root
+            super().__init__(*args, **kwargs)
+
+    with _lock:  # the class swap is visible to this construction only
+        viser.infra.WebsockServer = _PageServer
+        try:
+            server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
+        finally:
+            viser.infra.WebsockServer = original
+    if port and server.get_port() != port:
+        got = server.get_port()
+        server.stop()
+        raise OSError(f"cannot listen on {host}:{port}: the port is taken (viser offered {got})")
+    return server
