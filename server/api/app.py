@@ -14,7 +14,7 @@ from datetime import datetime
 
 from fastapi import FastAPI
 
-from server.api import admin, admin_data, demonstrations, home, operator, rater, runs
+from server.api import admin, admin_data, demonstrations, home, metrics, operator, rater, runs
 from server.api.deps import API_PREFIX, AppContext, StrictRoute
 from server.api.errors import install_error_handlers
 from server.api.middleware import BodySizeLimit
@@ -33,6 +33,7 @@ ROUTERS = (
     rater.router,
     demonstrations.router,
     runs.router,
+    metrics.router,
     operator.router,
     admin.router,
     admin_data.router,

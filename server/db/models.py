@@ -270,6 +270,22 @@ class Judgement(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class RunMetric(Base):
+    """One point of a run's learning curve, reported by its trainer worker: the value of
+    ``name`` (e.g. ``success_rate``, ``labels_used``) at training ``step``. Ids are the
+    readers' cursor, as for judgements."""
+
+    __tablename__ = "run_metrics"
+    __table_args__ = (Index("ix_run_metrics_run_id_id", "run_id", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    step: Mapped[int] = mapped_column(Integer)
+    name: Mapped[str] = mapped_column(String(64))
+    value: Mapped[float] = mapped_column(Float)
+    at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class AuditLog(Base):
     """Who did what to which object, for every state-changing administrative action.
 
@@ -301,6 +317,7 @@ __all__ = [
     "Judgement",
     "Query",
     "Rater",
+    "RunMetric",
     "Run",
     "Segment",
     "UTCDateTime",

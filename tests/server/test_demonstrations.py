@@ -62,3 +62,29 @@ def test_a_malformed_episode_is_refused_and_nothing_is_written(make_api, tmp_pat
     assert api.client.post(f"{V}/demonstrations", json={"steps": steps}).status_code == 401
     assert snapshot(api.database) == before
     assert not list((tmp_path / "store").glob("*.mcap"))
+
+
+def test_learning_curve_points_are_reported_and_read_after_a_cursor(api, snapshot):
+    from server.api.metrics import MetricsIn  # noqa: F401  (the route's own schema)
+
+    op = api.add_rater("worker", role="operator")
+    job = api.client.post(f"{V}/jobs", json={"kind": "fapl", "config": {}}, headers=op).json()
+    url = f"{V}/runs/{job['id']}/metrics"
+    pts = [{"step": s, "name": "success_rate", "value": s / 10} for s in range(3)]
+    assert api.client.post(url, json={"points": pts}, headers=op).json() == {"added": 3}
+    page = api.client.get(url, headers=op).json()
+    assert [p["value"] for p in page["points"]] == [0.0, 0.1, 0.2]
+    more = [{"step": 3, "name": "labels_used", "value": 40}]
+    api.client.post(url, json={"points": more}, headers=op)
+    after = api.client.get(url, params={"after": page["next_cursor"]}, headers=op).json()
+    assert [(p["name"], p["value"]) for p in after["points"]] == [("labels_used", 40.0)]
+    rater = api.add_rater("r")
+    before = snapshot(api.database)
+    bad = [{"step": 0, "name": "Bad Name", "value": 1.0}]
+    assert api.client.post(url, json={"points": bad}, headers=op).status_code == 422
+    assert (
+        api.client.post(f"{V}/runs/999/metrics", json={"points": pts}, headers=op).status_code
+        == 404
+    )
+    assert api.client.get(url, headers=rater).status_code == 403
+    assert snapshot(api.database) == before
