@@ -42,8 +42,15 @@ $(NODE_STAMP): tests/node/package.json tests/node/package-lock.json
 run: $(RUN_STAMP)
 	$(VENV)/bin/fapl run --dir runs $(ARGS)
 
+# Debian's Chromium for the browser tests (tests/web), driven by playwright's executable_path.
+CHROMIUM ?= /usr/bin/chromium
+
+$(CHROMIUM):
+	@echo "installing Debian's chromium for the browser tests (tests/web)"
+	apt-get install -y chromium || (apt-get update && apt-get install -y chromium)
+
 # The whole default suite (slow learning tests excluded: see test-slow).
-test: $(STAMP) $(NODE_STAMP)
+test: $(STAMP) $(NODE_STAMP) $(CHROMIUM)
 	$(PY) -m pytest -m "not slow" -q
 
 test-slow: $(STAMP)
@@ -57,7 +64,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
-bench: $(BENCH_STAMP)
+bench: $(BENCH_STAMP) $(CHROMIUM)
 	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:

@@ -43,6 +43,9 @@ log = logging.getLogger(__name__)
 CHOICE_TEXT = {"left": "left better", "right": "right better", "equal": "equal"}
 RETRY_SECONDS = 2.0  # between attempts to store an answer the service did not acknowledge
 POLL_SECONDS = 3.0  # between looks for new pairs while none waits
+#: Answers sooner than this after a pair appeared are ignored (with a word): a double
+#: keypress must not judge the next pair unseen.
+MIN_WATCH_SECONDS = 0.3
 
 
 class LabelSession:
@@ -230,9 +233,16 @@ class LabelSession:
                     else "There is no pair to judge right now."
                 )
                 return
+            watched = self._clock() - self.shown_at
+            if watched < MIN_WATCH_SECONDS:
+                self._say(
+                    f"Pair {self.pair.query_id} has just appeared: watch it first (that "
+                    "key press was ignored)."
+                )
+                return
             self.state = "submitting"
             pair = self.pair
-            ms = int((self._clock() - self.shown_at) * 1000)
+            ms = int(watched * 1000)
             self._set_answers_enabled(False)
         self._store(pair, choice, ms)
 

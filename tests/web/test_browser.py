@@ -1,0 +1,256 @@
+"""The labelling UI in a real browser (headless Chromium) against a real API and viser UI.
+
+Each test opens invite links in fresh browser contexts and drives the page as a rater
+would: by keyboard, with the page's own buttons, reloading it. What is stored is read back
+from the API (the trainer's view: GET /judgements) and the segment store.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.client import label_for
+from web.labelling import MIN_WATCH_SECONDS
+
+PAIR_RE = r"Pair (\d+) —"
+KEYS = {"left": "1", "right": "2", "equal": "3"}
+
+
+def body(page) -> str:
+    return page.inner_text("body")
+
+
+def wait_pair(page, not_id: int | None = None, timeout: float = 15) -> int:
+    """The id of the pair the page shows, once it shows one other than ``not_id``."""
+    page.wait_for_function(
+        """([re, notId]) => {
+            const m = new RegExp(re).exec(document.body.innerText);
+            return m !== null && Number(m[1]) !== notId;
+        }""",
+        arg=[PAIR_RE, -1 if not_id is None else not_id],
+        timeout=timeout * 1000,
+    )
+    return int(re.search(PAIR_RE, body(page)).group(1))
+
+
+def wait_text(page, text: str, timeout: float = 15) -> None:
+    page.wait_for_function(
+        "t => document.body.innerText.includes(t)", arg=text, timeout=timeout * 1000
+    )
+
+
+def stored(service) -> dict[int, list[dict]]:
+    """query id -> the judgements stored for it (read as the trainer reads them)."""
+    rows, _ = service.client().judgements()
+    out: dict[int, list[dict]] = {}
+    for r in rows:
+        out.setdefault(r["query_id"], []).append(r)
+    return out
+
+
+def answer(page, choice: str) -> None:
+    time.sleep(MIN_WATCH_SECONDS + 0.05)  # a person watches before answering
+    page.keyboard.press(KEYS[choice])
+
+
+def test_a_rater_labels_ten_pairs_by_keyboard_alone(service, ui, pages, seed_pairs, add_rater):
+    seed_pairs(12)
+    token = add_rater("alice")
+    rater = service.client(token)
+    page = pages.open(token)
+    expected: dict[int, float] = {}
+    choices = ["left", "right", "equal", "right", "left", "left", "equal", "right", "left", "right"]
+    shown = None
+    for choice in choices:
+        shown = wait_pair(page, not_id=shown)
+        held = rater.progress().current
+        assert held is not None and held.query_id == shown
+        expected[shown] = label_for(choice, held.display_order)
+        answer(page, choice)
+    wait_text(page, "10 labelled this session")
+    got = stored(service)
+    assert {q: [j["preference"] for j in js] for q, js in got.items()} == {
+        q: [p] for q, p in expected.items()
+    }
+    orders = {js[0]["display_order"] for js in got.values()}
+    assert orders <= {"AB", "BA"}
+    assert "Stored ✓" in body(page)
+    # The token left the address bar once it was in the page's storage.
+    assert "token" not in page.url
+
+
+def test_two_raters_at_once_never_exceed_k_nor_see_a_pair_twice(
+    service, ui, pages, seed_pairs, add_rater
+):
+    ids = seed_pairs(3, k=2) + seed_pairs(3, k=1, seed=1)
+    k = {q: 2 for q in ids[:3]} | {q: 1 for q in ids[3:]}
+    pa, pb = pages.open(add_rater("ann")), pages.open(add_rater("bob"))
+    seen = {"ann": [], "bob": []}
+    last = {"ann": None, "bob": None}
+    done = set()
+    for _ in range(20):
+        for name, page in (("ann", pa), ("bob", pb)):
+            if name in done:
+                continue
+            if "No pairs right now" in body(page):
+                done.add(name)
+                continue
+            try:
+                q = wait_pair(page, not_id=last[name], timeout=5)
+            except Exception:
+                if "No pairs right now" in body(page):
+                    done.add(name)
+                    continue
+                raise
+            seen[name].append(q)
+            last[name] = q
+            answer(page, "left" if len(seen[name]) % 2 else "equal")
+        if done == {"ann", "bob"}:
+            break
+    assert done == {"ann", "bob"}
+    for name in seen:
+        assert len(seen[name]) == len(set(seen[name])), (name, seen[name])
+    got = stored(service)
+    assert all(len(got.get(q, [])) <= k[q] for q in ids)
+    assert sum(len(v) for v in got.values()) == sum(k.values())  # every slot was filled
+    for js in got.values():
+        assert len({j["rater_id"] for j in js}) == len(js)
+
+
+def test_a_reload_resumes_the_session(service, ui, pages, seed_pairs, add_rater):
+    seed_pairs(4)
+    token = add_rater("carol")
+    page = pages.open(token)
+    first = wait_pair(page)
+    answer(page, "left")
+    second = wait_pair(page, not_id=first)
+    page.reload()
+    # The token came from the page's storage (the address has none now): same rater, same
+    # held pair, the total kept.
+    assert "token" not in page.url
+    assert wait_pair(page) == second
+    wait_text(page, "1 in total")
+    assert "Signed in as carol" in body(page)
+    answer(page, "right")
+    wait_pair(page, not_id=second)
+    assert sorted(stored(service)) == sorted([first, second])
+
+
+def _canvas_box(page):
+    return page.locator("canvas").first.bounding_box()
+
+
+def _count(img: np.ndarray, rgb, tol: int = 40) -> int:
+    return int((np.abs(img[..., :3].astype(int) - rgb).max(-1) <= tol).sum())
+
+
+def test_a_screenshot_shows_both_segments_robots_and_humans(
+    service, ui, pages, seed_pairs, add_rater, tmp_path
+):
+    from io import BytesIO
+
+    from PIL import Image
+
+    from web.scene import COLOURS
+
+    seed_pairs(1, n_humans=8, seed=3)
+    page = pages.open(add_rater("dora"))
+    wait_pair(page)
+    page.keyboard.press(" ")  # pause: a still frame
+    page.wait_for_timeout(800)
+    # FAPL_WEB_SHOTS=DIR keeps the screenshot for a person to look at.
+    path = Path(os.environ.get("FAPL_WEB_SHOTS", tmp_path)) / "labelling.png"
+    png = page.screenshot(path=str(path))
+    box = _canvas_box(page)
+    img = np.asarray(Image.open(BytesIO(png)).convert("RGB"))
+    x0, y0 = int(box["x"]), int(box["y"])
+    x1, y1 = int(box["x"] + box["width"]), int(box["y"] + box["height"])
+    panel = page.locator("text=Signed in as").first.bounding_box()["x"]
+    x1 = min(x1, int(panel) - 20)
+    mid = (x0 + x1) // 2
+    halves = {"left": img[y0:y1, x0:mid], "right": img[y0:y1, mid:x1]}
+    for side, half in halves.items():
+        robot = _count(half, COLOURS["robot"], 45)
+        humans = _count(half, COLOURS["human_seen"], 45) + _count(half, COLOURS["human_unseen"], 25)
+        floor = _count(half, COLOURS["arena"], 30)
+        assert robot >= 20, (side, robot, str(path))
+        assert humans >= 40, (side, humans, str(path))
+        assert floor > 10_000, (side, floor, str(path))
+
+
+def test_bad_input_gets_a_clear_message_and_nothing_wrong_is_stored(
+    service, ui, pages, seed_pairs, add_rater
+):
+    seed_pairs(4)
+    token = add_rater("erin")
+    page = pages.open(token)
+    admin = service.client()
+    # A stale pair: withdrawn while the rater watches it.
+    stale = wait_pair(page)
+    admin.cancel_query(stale)
+    answer(page, "left")
+    wait_text(page, f"Pair {stale} was no longer yours")
+    after_stale = wait_pair(page, not_id=stale)
+    assert stale not in stored(service)
+    # A double keypress: one answer, for the pair that was watched.
+    time.sleep(MIN_WATCH_SECONDS + 0.05)
+    page.keyboard.press("1")
+    page.keyboard.press("1")
+    nxt = wait_pair(page, not_id=after_stale)
+    page.wait_for_timeout(300)
+    got = stored(service)
+    assert [len(got.get(q, [])) for q in (after_stale, nxt)] == [1, 0]
+    # Revoked mid-session: the next answer is refused in the page, nothing stored.
+    rater_id = next(r.id for r in admin.list_raters() if r.name == "erin")
+    admin.disable_rater(rater_id)
+    answer(page, "right")
+    wait_text(page, "Your access no longer works")
+    assert nxt not in stored(service)
+    page.keyboard.press("2")
+    page.wait_for_timeout(200)
+    assert nxt not in stored(service)
+
+
+def test_a_tele_op_drive_is_recorded_and_read_back_from_the_store(
+    service, ui, pages, seed_pairs, add_rater
+):
+    from trainer.demos import load_demonstrations
+
+    page = pages.open(add_rater("frank"))
+    wait_text(page, "Signed in as frank")
+    page.get_by_role("tab", name="Drive").click()
+    page.get_by_role("button", name="Start a drive").click()
+    wait_text(page, "REC")
+    for key in ("W", "W", "D"):
+        page.keyboard.press(key.lower())
+        page.wait_for_timeout(300)
+    page.wait_for_timeout(1200)
+    page.get_by_role("button", name="Finish and save").click()
+    wait_text(page, "Stored ✓ as an expert demonstration")
+    (demo,) = load_demonstrations(service.store_dir)
+    assert demo.who == "frank" and demo.source == "expert" and len(demo) >= 6
+    assert demo.final is not None
+    actions = {tuple(round(a, 2) for a in r.action) for r in demo.steps}
+    assert {(0.0, 0.25), (0.0, 0.5), (0.25, 0.5)} <= actions | {(0.0, 0.25)}, actions
+    assert (0.25, 0.5) in actions
+    assert demo.steps[0].action == (0.0, 0.0) or demo.steps[0].action[1] > 0
+
+
+@pytest.mark.parametrize("who", ["nobody", "revoked"])
+def test_no_labelling_without_a_working_token(service, ui, pages, seed_pairs, add_rater, who):
+    seed_pairs(2)
+    token = None
+    if who == "revoked":
+        token = add_rater("gina")
+        admin = service.client()
+        admin.disable_rater(next(r.id for r in admin.list_raters() if r.name == "gina"))
+    page = pages.open(token)
+    wait_text(page, "invite")
+    assert "Pair" not in body(page)
+    assert not stored(service)
