@@ -117,6 +117,14 @@ class Settings:
         parse=_optional_str,
     )
 
+    ui_url: str | None = _setting(
+        None,
+        env="FAPL_UI_URL",
+        flag="--ui-url",
+        help="URL of the web UI (fapl web) serving these raters; /healthz then reports it too",
+        parse=_optional_str,
+    )
+
     def __post_init__(self) -> None:
         if not 0.0 < self.lease_seconds <= 7 * 24 * 3600:
             raise ValueError(

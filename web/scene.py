@@ -205,7 +205,8 @@ class PairScene:
                 f"{prefix}/arena{i}/bounds",
                 points=np.concatenate([segs, np.zeros((4, 2, 1))], 2).astype(np.float32),
                 colors=COLOURS["bounds"],
-                line_width=2.0,
+                thickness=2.0,
+                thickness_units="screen",
             )
             scene.add_label(f"{prefix}/arena{i}/label", text, position=(dx, y1 + 0.8, 0.0))
         disc_v, disc_f = _disc()
@@ -251,13 +252,15 @@ class PairScene:
             f"{prefix}/headings",
             points=np.zeros((1, 2, 3), np.float32),
             colors=COLOURS["heading"],
-            line_width=2.0,
+            thickness=2.0,
+            thickness_units="screen",
         )
         self._trails = scene.add_line_segments(
             f"{prefix}/trails",
             points=np.zeros((1, 2, 3), np.float32),
             colors=COLOURS["trail"],
-            line_width=1.5,
+            thickness=1.5,
+            thickness_units="screen",
         )
         self._flat = flat
         self.set_visible(False)

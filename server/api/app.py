@@ -11,6 +11,7 @@ import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from datetime import datetime
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -38,6 +39,18 @@ ROUTERS = (
     admin.router,
     admin_data.router,
 )
+
+
+async def _probe_ui(url: str) -> dict[str, Any]:
+    """Whether the web UI at ``url`` serves its page (within a second)."""
+    import httpx
+
+    try:
+        async with httpx.AsyncClient(timeout=1.0) as client:
+            r = await client.get(url)
+    except httpx.HTTPError as exc:
+        return {"url": url, "status": "unreachable", "error": type(exc).__name__}
+    return {"url": url, "status": "ok" if r.status_code == 200 else f"http {r.status_code}"}
 
 
 def create_app(
@@ -102,9 +115,12 @@ def create_app(
     app.include_router(home.router)  # GET /: where the docs and the token are
 
     @app.get("/healthz", tags=["health"], include_in_schema=True)
-    async def healthz() -> dict[str, str]:
-        """Liveness for load balancers and compose healthchecks (no data, no token)."""
-        return {"status": "ok"}
+    async def healthz() -> dict[str, Any]:
+        """Liveness for load balancers and compose healthchecks (no data, no token). With a
+        web UI configured (``--ui-url``), ``ui`` says whether it answers too."""
+        if not settings.ui_url:
+            return {"status": "ok"}
+        return {"status": "ok", "ui": await _probe_ui(settings.ui_url)}
 
     return app
 
