@@ -353,7 +353,9 @@ class LabelSession:
         """Advance the replay (the app's playback thread calls this at its rate)."""
         with self.lock:
             p = self.playback
-            if self.state not in ("watching", "submitting") or p is None:
+            # Only while the rater watches: once an answer is on its way, the browser's
+            # next frame should be the next pair, not more of this one.
+            if self.state != "watching" or p is None:
                 return
             if p.advance(wall_seconds):
                 self._draw_locked(sync_slider=True)

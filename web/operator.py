@@ -276,5 +276,5 @@ class AdminTab(_Refreshing):
         except (ApiError, ApiUnreachable) as exc:
             self.note.content = f"Could not export: {exc}"
             return
-        self.client.send_file_download(name, content)
+        self.client.send_file_download(name, content, save_immediately=True)
         self.note.content = f"Sent {name} ({len(content):,} bytes)."

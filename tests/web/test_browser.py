@@ -254,3 +254,56 @@ def test_no_labelling_without_a_working_token(service, ui, pages, seed_pairs, ad
     wait_text(page, "invite")
     assert "Pair" not in body(page)
     assert not stored(service)
+
+
+def test_operator_and_admin_views(service, ui, pages, seed_pairs, add_rater, tmp_path):
+    from web.operator import AdminTab, RunsTab
+
+    seed_pairs(2)
+    admin = service.client()
+    page = pages.open(service.admin_token)
+    wait_text(page, "Signed in as root")
+    # Operators: launch from the form, see it listed, cancel it, watch its curves.
+    page.get_by_role("tab", name="Runs").click()
+    page.get_by_role("button", name="Launch").click()
+    wait_text(page, "Launched job 1")
+    (job,) = admin.list_jobs()
+    assert job.kind == "fapl" and job.config["humans"] == 5 and job.status == "queued"
+    admin.report_metrics(job.id, [(s, "success_rate", s / 4) for s in range(4)])
+    admin.report_metrics(job.id, [(3, "labels_used", 120.0)])
+    wait_text(page, "queued")
+    runs = next(p for t in ui.tabs.values() for p in t.extras if isinstance(p, RunsTab))
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and (
+        len(runs.plots["success_rate"].data[0]) < 4 or runs.plots["labels_used"].data[1][0] == 0
+    ):
+        time.sleep(0.2)  # the tab refreshes itself every few seconds
+    xs, ys = runs.plots["success_rate"].data
+    assert list(xs) == [0, 1, 2, 3] and list(ys) == [0.0, 0.25, 0.5, 0.75]
+    assert list(runs.plots["labels_used"].data[1]) == [120.0]
+    page.get_by_role("button", name="Cancel job").click()
+    wait_text(page, "Job 1 is cancelled")
+    assert admin.list_jobs()[0].status == "cancelled"
+    # Admins: an invite link made in the page signs the new rater in.
+    page.get_by_role("tab", name="Admin").click()
+    name = page.locator("xpath=//*[text()='Name']/following::input[1]")
+    name.fill("zoe")
+    name.press("Enter")
+    page.wait_for_timeout(300)
+    page.get_by_role("button", name="Create invite link").click()
+    wait_text(page, "Invite link for zoe")
+    link = re.search(r"(http://\S+/#token=\S+)", body(page)).group(1)
+    other = pages.browser.new_context()
+    pages.contexts.append(other)
+    zoe = other.new_page()
+    zoe.on("request", lambda r: pages.requests.append(r.url))
+    zoe.goto(link)
+    wait_text(zoe, "Signed in as zoe")
+    wait_pair(zoe)
+    wait_text(page, "zoe")  # the raters table lists her
+    assert any(isinstance(p, AdminTab) for t in ui.tabs.values() for p in t.extras)
+    with page.expect_download() as download:
+        page.get_by_role("button", name="Download").click()
+    saved = tmp_path / download.value.suggested_filename
+    download.value.save_as(saved)
+    assert saved.suffix == ".parquet" and saved.stat().st_size > 0
