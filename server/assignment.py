@@ -756,3 +756,27 @@ def progress(session: Conn, rater_id: int, *, now: datetime) -> Progress:
         available=_N_AVAILABLE.scalar(conn, params),
         current=_live_lease(conn, rater_id, now),
     )
+
+
+# The next few queries :rater_id would be given (best first), read without locking anything:
+# what a UI may prefetch while the rater judges the pair they hold.
+_UPCOMING = (
+    select(Query.segment_a_id, Query.segment_b_id)
+    .where(*_eligible(), Query.is_gold == bindparam("p_gold", type_=Boolean()))
+    .order_by(Query.priority.desc(), Query.id.asc())
+    .limit(bindparam("p_limit", type_=Integer()))
+)
+
+
+def upcoming_segments(session: Session, rater_id: int, *, now: datetime, limit: int) -> list[str]:
+    """Segment ids of the pairs ``rater_id`` would most likely be given next, after the one
+    they hold: the best ``limit`` eligible ordinary pairs and the best gold one, in that
+    order, without duplicates. A hint for prefetching only: nothing is leased or locked, and
+    by the time the rater asks, another rater may have taken any of them."""
+    out: dict[str, None] = {}
+    for gold, n in ((False, limit), (True, 1)):
+        params = {"p_rater": rater_id, "p_now": now, "p_gold": gold, "p_limit": n}
+        for a, b in session.execute(_UPCOMING, params):
+            out.setdefault(a)
+            out.setdefault(b)
+    return list(out)

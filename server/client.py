@@ -373,6 +373,10 @@ class ApiClient:
         """Skip a leased pair; False if there was no live lease to release."""
         return bool(self._json("POST", f"/pairs/{query_id}/release")["released"])
 
+    def upcoming(self, limit: int = 2) -> list[str]:
+        """Segment ids of the pairs you would likely get next (a hint for prefetching)."""
+        return list(self._json("GET", "/pairs/upcoming", params={"limit": limit})["segments"])
+
     def progress(self) -> Progress:
         d = self._json("GET", "/me/progress")
         cur = d["current"]

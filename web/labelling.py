@@ -12,6 +12,9 @@ stores an identical repeat once, so nothing is lost or counted twice. A refusal 
 is no longer yours, the query was withdrawn) says so in the page and moves on; nothing is
 stored for it.
 
+While a pair is shown, the replays of the pairs likely to come next (``GET /pairs/upcoming``)
+are fetched into the app's segment cache, so the next pair is drawn at once.
+
 The answer is mapped from display order to DB order by :func:`server.client.label_for`.
 """
 
@@ -43,6 +46,7 @@ log = logging.getLogger(__name__)
 CHOICE_TEXT = {"left": "left better", "right": "right better", "equal": "equal"}
 RETRY_SECONDS = 2.0  # between attempts to store an answer the service did not acknowledge
 POLL_SECONDS = 3.0  # between looks for new pairs while none waits
+PREFETCH_PAIRS = 2  # ordinary pairs whose replay is fetched ahead (plus the next gold one)
 #: Answers sooner than this after a pair appeared are ignored (with a word): a double
 #: keypress must not judge the next pair unseen.
 MIN_WATCH_SECONDS = 0.3
@@ -194,6 +198,19 @@ class LabelSession:
                 self._set_answers_enabled(True)
             self.status.content = self._status_text()
         self._executor.submit(self._refresh_counts)
+        if pair is not None:
+            self._executor.submit(self._prefetch)
+
+    def _prefetch(self) -> None:
+        """Fetch the replay of the pairs likely to come next, while the rater judges this
+        one: when the answer is stored, the next pair is drawn from the cache at once."""
+        try:
+            for segment_id in self.api.upcoming(PREFETCH_PAIRS):
+                if self.state == "stopped":
+                    return
+                self._steps_of(self.api, segment_id)
+        except (ApiError, ApiUnreachable) as exc:
+            log.info("prefetch failed (the next pair is fetched when it comes): %s", exc)
 
     def _fetch(self, left_id: str, right_id: str) -> tuple[list, list]:
         """Both segments' steps, fetched at once (the second on the executor)."""

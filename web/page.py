@@ -8,9 +8,10 @@ The script does two things viser's client cannot be asked to do:
    ``client.local_storage`` reads (viser prefixes every key it manages with
    ``viser-user:``), and removes it from the address bar. On a reload the token is still
    in localStorage, so the session resumes; a new invite link replaces it.
-2. **No stray activation.** After a mouse click on a button, the button keeps the keyboard
-   focus, and the space bar (our play/pause hotkey) would click it again. The script
-   takes the focus off a clicked button, so keys only ever mean their hotkeys.
+2. **No stray activation.** After a mouse click on a button, a checkbox or a slider, it
+   keeps the keyboard focus: the space bar (our play/pause hotkey) would click the button
+   again or flip the checkbox, the arrows would move the slider. The script takes the focus
+   off what was clicked, so keys only ever mean their hotkeys.
 
 Everything else is viser's client exactly as its wheel ships it (one self-contained
 ``index.html``, which loads nothing from outside the machine).
@@ -40,10 +41,13 @@ _SCRIPT = """<script>
     try { localStorage.setItem(KEY, decodeURIComponent(m[1])); } catch (e) {}
     history.replaceState(null, "", window.location.pathname + window.location.search);
   }
-  document.addEventListener("click", function (e) {
-    var b = e.target && e.target.closest ? e.target.closest("button") : null;
-    if (b) { b.blur(); }
-  }, true);
+  var SELECT = "button, [role=slider], input[type=checkbox]";
+  var release = function (e) {
+    var el = e.target && e.target.closest ? e.target.closest(SELECT) : null;
+    if (el) { setTimeout(function () { el.blur(); }, 0); }
+  };
+  document.addEventListener("click", release, true);
+  document.addEventListener("pointerup", release, true);
 })();
 </script>"""
 SCRIPT = _SCRIPT.replace("KEY", json.dumps(VISER_STORAGE_PREFIX + TOKEN_KEY))

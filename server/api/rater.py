@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Response
 from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, Field
 
 from server import assignment
 from server.api import convert, respond, schemas
@@ -116,6 +117,22 @@ def progress(user: RaterUser, ctx: Ctx) -> schemas.Progress:
     return schemas.Progress(
         judged=p.judged, skipped=p.skipped, available=p.available, current=current
     )
+
+
+class Upcoming(BaseModel):
+    segments: list[str] = Field(
+        description="segment ids of the pairs you would most likely be given next (a hint "
+        "for prefetching their replay; nothing is leased)"
+    )
+
+
+@router.get("/pairs/upcoming", response_model=Upcoming)
+def upcoming(user: RaterUser, ctx: Ctx, limit: Annotated[int, Query(ge=1, le=10)] = 2) -> Upcoming:
+    """The segments of the next pairs you would likely get after the one you hold, so a UI
+    can fetch their replay while you judge (the web UI's prefetch)."""
+    with ctx.db.read() as session:
+        ids = assignment.upcoming_segments(session, user.id, now=ctx.clock(), limit=limit)
+    return Upcoming(segments=ids)
 
 
 @router.get(

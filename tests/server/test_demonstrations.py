@@ -88,3 +88,20 @@ def test_learning_curve_points_are_reported_and_read_after_a_cursor(api, snapsho
     )
     assert api.client.get(url, headers=rater).status_code == 403
     assert snapshot(api.database) == before
+
+
+def test_upcoming_names_the_segments_of_the_next_pairs_without_leasing(api, snapshot):
+    segs = api.add_segments(8)
+    api.add_queries(
+        [{"segment_a": segs[2 * i], "segment_b": segs[2 * i + 1], "priority": -i} for i in range(4)]
+    )
+    h = api.add_rater("ahead")
+    first = api.next_pair(h)
+    before = snapshot(api.database)
+    up = api.client.get(f"{V}/pairs/upcoming", params={"limit": 2}, headers=h).json()
+    assert snapshot(api.database) == before  # a hint: nothing leased
+    held = {first["segment_a"]["id"], first["segment_b"]["id"]}
+    assert not held & set(up["segments"]) and len(up["segments"]) == 4
+    api.judge(h, first)
+    nxt = api.next_pair(h)
+    assert {nxt["segment_a"]["id"], nxt["segment_b"]["id"]} <= set(up["segments"])

@@ -54,6 +54,8 @@ CHROMIUM_FLAGS = [
     # WebGL in software (SwiftShader): the viser canvas needs WebGL and there is no GPU.
     "--enable-unsafe-swiftshader",
 ]
+#: How long a closed tab's pair stays held (a reload within it resumes the pair).
+RELEASE_GRACE = 4.0
 LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1", "[::1]"}
 
 
@@ -184,7 +186,7 @@ def _seed_pairs(
 def ui(service: Service) -> Iterator[object]:
     from web.app import WebApp
 
-    app = WebApp(service.url, port=0, release_grace=1.0)
+    app = WebApp(service.url, port=0, release_grace=RELEASE_GRACE)
     yield app
     app.stop()
 

@@ -307,3 +307,21 @@ def test_operator_and_admin_views(service, ui, pages, seed_pairs, add_rater, tmp
     saved = tmp_path / download.value.suggested_filename
     download.value.save_as(saved)
     assert saved.suffix == ".parquet" and saved.stat().st_size > 0
+
+
+def test_a_closed_tab_releases_its_pair(service, ui, pages, seed_pairs, add_rater):
+    seed_pairs(2)
+    token = add_rater("ivy")
+    page = pages.open(token)
+    held = wait_pair(page)
+    page.context.close()
+    pages.contexts.remove(page.context)
+    rater = service.client(token)
+    assert rater.progress().current.query_id == held  # still held during the grace period
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and rater.progress().current is not None:
+        time.sleep(0.25)
+    p = rater.progress()
+    assert p.current is None and p.skipped == 1  # back in the pool for the others
+    other = service.client(add_rater("jay"))
+    assert other.next_pair().query_id == held
