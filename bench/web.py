@@ -42,19 +42,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = [
-    "--headless=new",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--enable-unsafe-swiftshader",
-]
-
 # In the page: the time of the last keydown, and the time the page's text first named a
 # pair other than the one shown at that keydown, plus two animation frames.
 PROBE = """
@@ -125,19 +112,7 @@ def seed(api_url: str, token: str, store: Path, pairs: int, length: int, humans:
     ]
     path = SegmentStore(store).write_segments(segs)
     api = ApiClient(api_url, token)
-    api.register_segments(
-        [
-            {
-                "id": s.segment_id,
-                "episode": s.meta.episode,
-                "source": s.meta.source,
-                "start_step": s.meta.start_step,
-                "length": s.meta.length,
-                "store_file": path.name,
-            }
-            for s in segs
-        ]
-    )
+    api.register_stored(segs, path.name)
     api.register_queries(
         [
             {"segment_a": segs[2 * i].segment_id, "segment_b": segs[2 * i + 1].segment_id}
@@ -203,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     from playwright.sync_api import sync_playwright
 
     from server.client import ApiClient
+    from web.browser import launch
 
     tmp = Path(tempfile.mkdtemp(prefix="fapl-bench-web-"))
     store = tmp / "store"
@@ -252,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         rater = api.create_rater("bench-latency").token
         others = [api.create_rater(f"bench-{i}").token for i in range(args.clients)]
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+            browser = launch(pw)
             log(f"latency over {args.pairs} pairs ...")
             both = measure_latency(browser, ui_url, rater, args.pairs)
             lat = [d for d, _ in both]

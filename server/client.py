@@ -480,6 +480,23 @@ class ApiClient:
     def register_segments(self, segments: list[Mapping[str, Any]]) -> dict[str, int]:
         return self._json("POST", "/segments", json_body={"segments": list(segments)})
 
+    def register_stored(self, segments: Iterable[Any], store_file: str) -> dict[str, int]:
+        """Register segments (:class:`server.store.Segment`) already written to the store in
+        ``store_file`` (the name ``SegmentStore.write_segments`` returned)."""
+        return self.register_segments(
+            [
+                {
+                    "id": s.segment_id,
+                    "episode": s.meta.episode,
+                    "source": s.meta.source,
+                    "start_step": s.meta.start_step,
+                    "length": s.meta.length,
+                    "store_file": store_file,
+                }
+                for s in segments
+            ]
+        )
+
     def register_queries(self, queries: list[Mapping[str, Any]]) -> list[int]:
         d = self._json("POST", "/queries", json_body={"queries": list(queries)})
         return [q["id"] for q in d["queries"]]

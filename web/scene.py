@@ -209,44 +209,18 @@ class PairScene:
                 thickness_units="screen",
             )
             scene.add_label(f"{prefix}/arena{i}/label", text, position=(dx, y1 + 0.8, 0.0))
-        disc_v, disc_f = _disc()
-        ring_v, ring_f = _ring(0.82)
-        goal_v, goal_f = _ring(0.45)
-        zero = np.zeros((m, 3), np.float32)
-        ident = np.tile(np.array([1, 0, 0, 0], np.float32), (m, 1))
-        flat = dict(lod="off", cast_shadow=False, receive_shadow=False, flat_shading=True)
-        self._robots = scene.add_batched_meshes_simple(
-            f"{prefix}/robots", disc_v, disc_f, ident, zero, batched_colors=COLOURS["robot"], **flat
+        self._flat = dict(lod="off", cast_shadow=False, receive_shadow=False, flat_shading=True)
+        disc, ring, goal_ring = _disc(), _ring(0.82), _ring(0.45)
+        zeros = np.zeros(m, np.float32)
+        self._robots = self._batched("robots", disc, m, COLOURS["robot"])
+        self._goals = self._batched(
+            "goals", goal_ring, m, COLOURS["goal"], batched_scales=np.full(m, 0.45, np.float32)
         )
-        self._goals = scene.add_batched_meshes_simple(
-            f"{prefix}/goals",
-            goal_v,
-            goal_f,
-            ident,
-            zero,
-            batched_colors=COLOURS["goal"],
-            batched_scales=np.full(m, 0.45, np.float32),
-            **flat,
+        self._comfort = self._batched(
+            "comfort", ring, m, COLOURS["comfort"], batched_opacities=zeros
         )
-        self._comfort = scene.add_batched_meshes_simple(
-            f"{prefix}/comfort",
-            ring_v,
-            ring_f,
-            ident,
-            zero,
-            batched_colors=COLOURS["comfort"],
-            batched_opacities=np.zeros(m, np.float32),
-            **flat,
-        )
-        self._hits = scene.add_batched_meshes_simple(
-            f"{prefix}/collisions",
-            ring_v,
-            ring_f,
-            ident,
-            zero,
-            batched_colors=COLOURS["collision"],
-            batched_opacities=np.zeros(m, np.float32),
-            **flat,
+        self._hits = self._batched(
+            "collisions", ring, m, COLOURS["collision"], batched_opacities=zeros
         )
         self._headings = scene.add_line_segments(
             f"{prefix}/headings",
@@ -262,8 +236,21 @@ class PairScene:
             thickness=1.5,
             thickness_units="screen",
         )
-        self._flat = flat
         self.set_visible(False)
+
+    def _batched(self, name: str, mesh, n: int, colour, **kw):
+        """A batched mesh of ``n`` flat instances of ``mesh`` (vertices, faces) at the origin."""
+        ident = np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1))
+        return self.scene.add_batched_meshes_simple(
+            f"{self.prefix}/{name}",
+            mesh[0],
+            mesh[1],
+            ident,
+            np.zeros((n, 3), np.float32),
+            batched_colors=colour,
+            **self._flat,
+            **kw,
+        )
 
     def set_visible(self, visible: bool) -> None:
         self._root.visible = visible
@@ -282,33 +269,20 @@ class PairScene:
         if n != self._n_humans:  # the instance count is fixed per mesh: rebuild it
             if self._humans is not None:
                 self._humans.remove()
-            v, f = _disc()
-            ones = np.tile(np.array([1, 0, 0, 0], np.float32), (max(n, 1), 1))
-            self._humans = self.scene.add_batched_meshes_simple(
-                f"{self.prefix}/humans",
-                v,
-                f,
-                ones[:n],
-                np.zeros((n, 3), np.float32),
-                batched_colors=COLOURS["human_seen"],
-                **self._flat,
-            )
+            self._humans = self._batched("humans", _disc(), n, COLOURS["human_seen"])
             self._n_humans = n
         fov = tracks[0].fov
         if fov != self._wedge_fov:
             if self._fov is not None:
                 self._fov.remove()
             v, f = _wedge(fov)
-            self._fov = self.scene.add_batched_meshes_simple(
-                f"{self.prefix}/fov",
-                v,
-                f,
-                np.tile(np.array([1, 0, 0, 0], np.float32), (m, 1)),
-                np.zeros((m, 3), np.float32),
-                batched_colors=COLOURS["fov"],
+            self._fov = self._batched(
+                "fov",
+                (v, f),
+                m,
+                COLOURS["fov"],
                 batched_scales=np.full(m, WEDGE_LENGTH, np.float32),
                 opacity=0.45,
-                **self._flat,
             )
             self._wedge_fov = fov
         self._goals.batched_positions = np.array([[*t.goal, 0.005] for t in tracks], np.float32)

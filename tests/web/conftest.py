@@ -41,34 +41,20 @@ def _server_fixtures():
 _fixtures = _server_fixtures()
 fresh_postgres_schema, migrated = _fixtures.fresh_postgres_schema, _fixtures.migrated
 
-CHROMIUM = Path(os.environ.get("FAPL_CHROMIUM", "/usr/bin/chromium"))
-CHROMIUM_FLAGS = [
-    "--headless=new",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    # WebGL in software (SwiftShader): the viser canvas needs WebGL and there is no GPU.
-    "--enable-unsafe-swiftshader",
-]
 #: How long a closed tab's pair stays held (a reload within it resumes the pair).
 RELEASE_GRACE = 4.0
 LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1", "[::1]"}
 
 
 def launch_chromium(playwright):
-    if not CHROMIUM.exists():
-        message = (
-            f"{CHROMIUM} is missing: the browser tests use Debian's chromium package "
-            "(`apt-get install -y chromium`; `make test` installs it)"
-        )
+    from web.browser import launch
+
+    try:
+        return launch(playwright)
+    except FileNotFoundError as exc:
         if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(message)
-        pytest.skip(message)
-    return playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_FLAGS)
+            pytest.fail(str(exc))
+        pytest.skip(str(exc))
 
 
 @dataclass
@@ -156,19 +142,7 @@ def _seed_pairs(
     ]
     path = SegmentStore(svc.store_dir).write_segments(segs)
     api = svc.client()
-    api.register_segments(
-        [
-            {
-                "id": s.segment_id,
-                "episode": s.meta.episode,
-                "source": s.meta.source,
-                "start_step": s.meta.start_step,
-                "length": s.meta.length,
-                "store_file": path.name,
-            }
-            for s in segs
-        ]
-    )
+    api.register_stored(segs, path.name)
     return api.register_queries(
         [
             {
