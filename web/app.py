@@ -34,7 +34,7 @@ from server.client import ApiClient, ApiError, ApiUnreachable, Me, Unauthorized
 from web.labelling import POLL_SECONDS, LabelSession
 from web.operator import AdminTab, RunsTab
 from web.page import TOKEN_KEY, make_viser_server
-from web.scene import camera_for
+from web.scene import reset_camera
 from web.teleop import DriveTab
 
 __all__ = ["WebApp"]
@@ -225,10 +225,7 @@ class WebApp:
     def _build(self, tab: Tab) -> None:
         client, me = tab.client, tab.me
         client.gui.reset()
-        aspect = 16 / 9
-        client.camera.position = camera_for(aspect)
-        client.camera.look_at = (0.0, 0.0, 0.0)
-        client.camera.up_direction = (0.0, 1.0, 0.0)
+        reset_camera(client)
         client.gui.add_markdown(f"Signed in as **{me.name}** ({me.role})")
         tabs = client.gui.add_tab_group()
         with tabs.add_tab("Label"):

@@ -37,7 +37,7 @@ from server.client import (
     Unauthorized,
 )
 from web.playback import SPEEDS, Playback
-from web.scene import PairScene
+from web.scene import PairScene, reset_camera
 
 __all__ = ["LabelSession", "CHOICE_TEXT", "RETRY_SECONDS"]
 
@@ -103,6 +103,7 @@ class LabelSession:
             )
             self.loop = gui.add_checkbox("Loop", initial_value=False)
             gui.add_markdown("Arrows ← → step back / forward.")
+            self.b_view = gui.add_button("Reset view")
         self.b_skip = gui.add_button("Skip this pair", color="gray")
         for button, choice in (
             (self.b_left, "left"),
@@ -113,6 +114,7 @@ class LabelSession:
         self.b_play.on_click(lambda _e: self.control("toggle"))
         self.b_restart.on_click(lambda _e: self.control("restart"))
         self.b_skip.on_click(lambda _e: self.skip())
+        self.b_view.on_click(lambda _e: reset_camera(self.client))
         self.slider.on_update(self._on_slider)
         self.speed.on_update(lambda e: e.client is not None and self._on_speed())
         self.loop.on_update(lambda e: e.client is not None and self._on_loop())

@@ -1,6 +1,6 @@
 """viser's own page, served with one small script of ours added to its ``<head>``.
 
-The script does two things viser's client cannot be asked to do:
+The script does what viser's client cannot be asked to do:
 
 1. **The invite token.** An invite link is ``http://UI/#token=fapl_...``: the token rides in
    the URL fragment, which browsers never send to a server (it stays out of access logs).
@@ -12,6 +12,11 @@ The script does two things viser's client cannot be asked to do:
    keeps the keyboard focus: the space bar (our play/pause hotkey) would click the button
    again or flip the checkbox, the arrows would move the slider. The script takes the focus
    off what was clicked, so keys only ever mean their hotkeys.
+
+3. **Keys are ours.** viser's viewer moves its camera with W A S D Q E and the arrows; here
+   those keys are hotkeys (tele-op, scrubbing), so they stop at the page's root element:
+   the hotkeys, registered there, still see them; the camera, listening further up, does
+   not.
 
 Everything else is viser's client exactly as its wheel ships it (one self-contained
 ``index.html``, which loads nothing from outside the machine).
@@ -38,7 +43,7 @@ _SCRIPT = """<script>
 (function () {
   var m = /(?:^#|&)token=([^&]+)/.exec(window.location.hash);
   if (m) {
-    try { localStorage.setItem(KEY, decodeURIComponent(m[1])); } catch (e) {}
+    try { localStorage.setItem(__TOKEN_KEY__, decodeURIComponent(m[1])); } catch (e) {}
     history.replaceState(null, "", window.location.pathname + window.location.search);
   }
   var SELECT = "button, [role=slider], input[type=checkbox]";
@@ -48,9 +53,15 @@ _SCRIPT = """<script>
   };
   document.addEventListener("click", release, true);
   document.addEventListener("pointerup", release, true);
+  var CAMERA_KEYS = /^(Key[WASDQE]|Arrow(Up|Down|Left|Right))$/;
+  document.documentElement.addEventListener("keydown", function (e) {
+    var t = e.target;
+    var typing = t && (t.tagName === "INPUT" || t.tagName === "TEXTAREA" || t.isContentEditable);
+    if (!typing && CAMERA_KEYS.test(e.code)) { e.stopPropagation(); }
+  });
 })();
 </script>"""
-SCRIPT = _SCRIPT.replace("KEY", json.dumps(VISER_STORAGE_PREFIX + TOKEN_KEY))
+SCRIPT = _SCRIPT.replace("__TOKEN_KEY__", json.dumps(VISER_STORAGE_PREFIX + TOKEN_KEY))
 
 _lock = threading.Lock()
 

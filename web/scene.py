@@ -24,7 +24,7 @@ import numpy as np
 
 from envsim.record import RaterStep
 
-__all__ = ["OFFSET", "ARENA", "COLOURS", "Track", "PairScene", "camera_for"]
+__all__ = ["OFFSET", "ARENA", "COLOURS", "Track", "PairScene", "camera_for", "reset_camera"]
 
 #: The arena drawn behind each segment (the fapl preset's 22 m x 20 m, centred).
 ARENA = (-11.0, 11.0, -10.0, 10.0)
@@ -156,6 +156,13 @@ def camera_for(aspect: float, fov_y: float = math.radians(50)) -> tuple[float, f
     height = (ARENA[3] - ARENA[2]) + 4.0
     half_h = max(height / 2, width / 2 / max(aspect, 0.1))
     return (0.0, -0.001, half_h / math.tan(fov_y / 2))
+
+
+def reset_camera(client, aspect: float = 16 / 9) -> None:
+    """Look straight down on both arenas (the view a tab starts with)."""
+    client.camera.position = camera_for(aspect)
+    client.camera.look_at = (0.0, 0.0, 0.0)
+    client.camera.up_direction = (0.0, 1.0, 0.0)
 
 
 class PairScene:

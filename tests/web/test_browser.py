@@ -39,6 +39,21 @@ def wait_pair(page, not_id: int | None = None, timeout: float = 15) -> int:
     return int(re.search(PAIR_RE, body(page)).group(1))
 
 
+def wait_pair_or_none(page, not_id: int | None, timeout: float = 15) -> int | None:
+    """The next pair's id, or None once the page says no pair waits."""
+    page.wait_for_function(
+        """([re, notId]) => {
+            const text = document.body.innerText;
+            const m = new RegExp(re).exec(text);
+            return text.includes("No pairs right now") || (m !== null && Number(m[1]) !== notId);
+        }""",
+        arg=[PAIR_RE, -1 if not_id is None else not_id],
+        timeout=timeout * 1000,
+    )
+    m = re.search(PAIR_RE, body(page))
+    return None if m is None or int(m.group(1)) == not_id else int(m.group(1))
+
+
 def wait_text(page, text: str, timeout: float = 15) -> None:
     page.wait_for_function(
         "t => document.body.innerText.includes(t)", arg=text, timeout=timeout * 1000
@@ -98,16 +113,10 @@ def test_two_raters_at_once_never_exceed_k_nor_see_a_pair_twice(
         for name, page in (("ann", pa), ("bob", pb)):
             if name in done:
                 continue
-            if "No pairs right now" in body(page):
+            q = wait_pair_or_none(page, not_id=last[name])
+            if q is None:
                 done.add(name)
                 continue
-            try:
-                q = wait_pair(page, not_id=last[name], timeout=5)
-            except Exception:
-                if "No pairs right now" in body(page):
-                    done.add(name)
-                    continue
-                raise
             seen[name].append(q)
             last[name] = q
             answer(page, "left" if len(seen[name]) % 2 else "equal")
@@ -146,8 +155,18 @@ def _canvas_box(page):
     return page.locator("canvas").first.bounding_box()
 
 
-def _count(img: np.ndarray, rgb, tol: int = 40) -> int:
-    return int((np.abs(img[..., :3].astype(int) - rgb).max(-1) <= tol).sum())
+def _classes(img: np.ndarray) -> dict[str, int]:
+    """Pixels by what they show. The renderer tone-maps (the arena's (236, 238, 242) comes
+    out about (218, 219, 220)), so colours are told apart by hue: the robot is the blue one,
+    humans the robot sees are green, those it does not are mid grey, the floor light grey."""
+    r, g, b = (img[..., i].astype(int) for i in range(3))
+    grey = (np.abs(r - g) < 8) & (np.abs(g - b) < 8)
+    return {
+        "robot": int(((b > r + 50) & (b > g + 15)).sum()),
+        "human_seen": int(((g > r + 30) & (g > b + 30)).sum()),
+        "human_unseen": int((grey & (r > 140) & (r < 200)).sum()),
+        "floor": int((grey & (r >= 205) & (r < 235)).sum()),
+    }
 
 
 def test_a_screenshot_shows_both_segments_robots_and_humans(
@@ -157,13 +176,13 @@ def test_a_screenshot_shows_both_segments_robots_and_humans(
 
     from PIL import Image
 
-    from web.scene import COLOURS
-
     seed_pairs(1, n_humans=8, seed=3)
     page = pages.open(add_rater("dora"))
     wait_pair(page)
-    page.keyboard.press(" ")  # pause: a still frame
-    page.wait_for_timeout(800)
+    page.keyboard.press(" ")  # pause, then step back to the first frame: a known still
+    for _ in range(15):
+        page.keyboard.press("ArrowLeft")
+    page.wait_for_timeout(1000)
     # FAPL_WEB_SHOTS=DIR keeps the screenshot for a person to look at.
     path = Path(os.environ.get("FAPL_WEB_SHOTS", tmp_path)) / "labelling.png"
     png = page.screenshot(path=str(path))
@@ -176,12 +195,10 @@ def test_a_screenshot_shows_both_segments_robots_and_humans(
     mid = (x0 + x1) // 2
     halves = {"left": img[y0:y1, x0:mid], "right": img[y0:y1, mid:x1]}
     for side, half in halves.items():
-        robot = _count(half, COLOURS["robot"], 45)
-        humans = _count(half, COLOURS["human_seen"], 45) + _count(half, COLOURS["human_unseen"], 25)
-        floor = _count(half, COLOURS["arena"], 30)
-        assert robot >= 20, (side, robot, str(path))
-        assert humans >= 40, (side, humans, str(path))
-        assert floor > 10_000, (side, floor, str(path))
+        seen = _classes(half)
+        assert seen["robot"] >= 30, (side, seen, str(path))  # a 0.3 m disc is ~60 px here
+        assert seen["human_seen"] + seen["human_unseen"] >= 100, (side, seen, str(path))
+        assert seen["floor"] > 50_000, (side, seen, str(path))
 
 
 def test_bad_input_gets_a_clear_message_and_nothing_wrong_is_stored(
@@ -231,6 +248,8 @@ def test_a_tele_op_drive_is_recorded_and_read_back_from_the_store(
         page.keyboard.press(key.lower())
         page.wait_for_timeout(300)
     page.wait_for_timeout(1200)
+    if os.environ.get("FAPL_WEB_SHOTS"):
+        page.screenshot(path=str(Path(os.environ["FAPL_WEB_SHOTS"]) / "drive.png"))
     page.get_by_role("button", name="Finish and save").click()
     wait_text(page, "Stored ✓ as an expert demonstration")
     (demo,) = load_demonstrations(service.store_dir)
