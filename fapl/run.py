@@ -14,7 +14,9 @@ One command that leaves a newcomer with a working service to look at and label:
 4. if it is not there yet, writes an animation of one episode
    (``<dir>/run-demo/episode.gif``: a name of its own, so that it never replaces what
    ``fapl demo --out <dir>/demo`` wrote);
-5. starts ``fapl serve`` on those defaults.
+5. on first use, creates a rater account (its token in ``<dir>/rater-token``);
+6. starts the web UI (``fapl web``, on ``--ui-port``) and ``fapl serve`` on those defaults,
+   and prints two links into the UI: the rater's invite link and the admin's.
 
 Every step is idempotent: running it again reuses the database, the store, the pairs and
 the animation, and only serves.
@@ -57,6 +59,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--episodes", type=int, default=4, help="demo episodes per behaviour on first use (4)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the demo episodes (0)")
+    p.add_argument(
+        "--ui-port",
+        type=int,
+        default=None,
+        help="port of the web UI (8001; any free one when --api-port is 0)",
+    )
+    p.add_argument("--no-ui", action="store_true", help="serve the API only, without the web UI")
     p.add_argument(
         "--no-serve", action="store_true", help="prepare everything, print how to serve, exit"
     )
@@ -277,9 +286,75 @@ def _run(args: argparse.Namespace) -> int:
     if args.no_serve:
         _say(f"ready; serve with: {fapl} " + " ".join(serve))
         return 0
-    port = "PORT" if args.api_port == 0 else args.api_port
-    _say(
-        f"serving; open http://{args.host}:{port}/ (API docs at /docs, the admin token "
-        f"in {token_file}); Ctrl-C stops"
-    )
-    return fapl_main(serve)
+    if args.no_ui:
+        port = "PORT" if args.api_port == 0 else args.api_port
+        _say(
+            f"serving; open http://{args.host}:{port}/ (API docs at /docs, the admin token "
+            f"in {token_file}); Ctrl-C stops"
+        )
+        return fapl_main(serve)
+    return _serve_with_ui(args, serve, db_url, token_file, root / "rater-token")
+
+
+def _free_port(host: str) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
+
+
+def _rater_token(db_url: str, token_file: Path) -> str:
+    """The demo rater's token: from ``token_file``, or a new account's (written there)."""
+    if token_file.exists():
+        return token_file.read_text().strip()
+    from sqlalchemy import select
+
+    from server.auth import create_rater
+    from server.db.engine import Database
+    from server.db.models import Rater
+
+    db = Database(db_url)
+    try:
+        with db.write() as session:
+            taken = set(session.scalars(select(Rater.name)))
+            name = next(
+                n
+                for k in itertools.count(1)
+                if (n := "rater" if k == 1 else f"rater-{k}") not in taken
+            )
+            _, token = create_rater(session, name, "rater", via="cli")
+    finally:
+        db.dispose()
+    token_file.write_text(token + "\n")
+    os.chmod(token_file, 0o600)
+    _say(f"created the rater account {name!r} (its token in {token_file})")
+    return token
+
+
+def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_file: Path) -> int:
+    """Start the web UI in this process (its own threads), then serve the API here."""
+    from fapl.cli import main as fapl_main
+    from web.app import WebApp
+
+    api_port = args.api_port or _free_port(args.host)
+    ui_port = args.ui_port if args.ui_port is not None else (8001 if args.api_port else 0)
+    serve[serve.index("--api-port") + 1] = str(api_port)
+    rater = _rater_token(db_url, rater_file)
+    try:
+        ui = WebApp(f"http://{args.host}:{api_port}", host=args.host, port=ui_port)
+    except OSError as exc:
+        print(f"fapl run: the web UI: {exc} (choose another with --ui-port)", file=sys.stderr)
+        return 1
+    try:
+        _say(f"web UI on {ui.url}")
+        _say(f"  rater link: {ui.invite_link(rater)}")
+        if admin_file.exists():
+            _say(f"  admin link: {ui.invite_link(admin_file.read_text().strip())}")
+        _say(
+            f"serving; open {ui.url}/ to label, http://{args.host}:{api_port}/ for the API "
+            "(docs at /docs); Ctrl-C stops"
+        )
+        return fapl_main(serve + ["--ui-url", ui.url, "--public-url", ui.public_url])
+    finally:
+        ui.stop()

@@ -25,6 +25,7 @@ Everything else is viser's client exactly as its wheel ships it (one self-contai
 from __future__ import annotations
 
 import json
+import logging
 import tempfile
 import threading
 from pathlib import Path
@@ -41,11 +42,16 @@ VISER_STORAGE_PREFIX = "viser-user:"
 
 _SCRIPT = """<script>
 (function () {
-  var m = /(?:^#|&)token=([^&]+)/.exec(window.location.hash);
-  if (m) {
+  var take = function () {
+    var m = /(?:^#|&)token=([^&]+)/.exec(window.location.hash);
+    if (!m) { return false; }
     try { localStorage.setItem(__TOKEN_KEY__, decodeURIComponent(m[1])); } catch (e) {}
     history.replaceState(null, "", window.location.pathname + window.location.search);
-  }
+    return true;
+  };
+  take();
+  // An invite link pasted into an open tab changes only the fragment: sign in anew.
+  window.addEventListener("hashchange", function () { if (take()) { location.reload(); } });
   var SELECT = "button, [role=slider], input[type=checkbox]";
   var release = function (e) {
     var el = e.target && e.target.closest ? e.target.closest(SELECT) : null;
@@ -94,6 +100,8 @@ def make_viser_server(
     private directory holding the patched copy. viser moves to the next free port when
     ``port`` is taken: this raises OSError instead (``port`` 0 picks any free one).
     """
+    if not verbose:  # websockets announces "server listening on ..." at INFO: not our news
+        logging.getLogger("websockets.server").setLevel(logging.WARNING)
     root = Path(tempfile.mkdtemp(prefix="fapl-web-"))
     (root / "index.html").write_bytes(patched_index())
     original = viser.infra.WebsockServer

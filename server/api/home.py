@@ -2,7 +2,9 @@
 
 A short page that says where the interactive docs are, where the admin token comes from and
 which three calls label a pair: HTML for browsers, JSON for clients that ask for it, plain
-text otherwise (``curl http://127.0.0.1:8000/``). The browser UI will take this route over.
+text otherwise (``curl http://127.0.0.1:8000/``). When the service knows its web UI
+(``--ui-url``, as ``make run`` sets it), the page leads with a link to it: that is where a
+person labels.
 """
 
 from __future__ import annotations
@@ -52,16 +54,21 @@ def _links(base: str) -> dict[str, str]:
 
 # Links are absolute (base: the URL the client used, with any root path) so that the plain
 # text can be copied into a browser or a curl command; paths stay paths.
-def _as_json(base: str, root: str) -> str:
+UI = "Label in the browser (the web UI; open your invite link): "
+
+
+def _as_json(base: str, root: str, ui: str | None = None) -> str:
     calls = [{"method": m, "path": root + p, "what": w} for m, p, w in LABEL_CALLS]
-    return json.dumps({"service": TITLE, **_links(base), "token": TOKEN, "label": calls})
+    extra = {} if ui is None else {"ui": ui}
+    return json.dumps({"service": TITLE, **extra, **_links(base), "token": TOKEN, "label": calls})
 
 
-def _as_text(base: str, root: str) -> str:
+def _as_text(base: str, root: str, ui: str | None = None) -> str:
     links = _links(base)
     lines = [
         TITLE,
         "",
+        *([] if ui is None else [UI + ui, ""]),
         f"Interactive API docs: {links['docs']} (schema: {links['openapi']})",
         "",
         *textwrap.wrap(TOKEN, 88),
@@ -73,7 +80,7 @@ def _as_text(base: str, root: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _as_html(base: str, root: str) -> str:
+def _as_html(base: str, root: str, ui: str | None = None) -> str:
     def e(text: str) -> str:  # escaped, `code` spans as <code>
         return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(text))
 
@@ -85,7 +92,8 @@ def _as_html(base: str, root: str) -> str:
     return (
         f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{TITLE}</title>'
         f"</head><body><h1>{TITLE}</h1>"
-        f'<p>Interactive API docs: <a href="{e(links["docs"])}">{e(links["docs"])}</a> '
+        + ("" if ui is None else f'<p><strong>{e(UI)}<a href="{e(ui)}">{e(ui)}</a></strong></p>')
+        + f'<p>Interactive API docs: <a href="{e(links["docs"])}">{e(links["docs"])}</a> '
         f'(schema: <a href="{e(links["openapi"])}">{e(links["openapi"])}</a>)</p>'
         f"<p>{e(TOKEN)}</p><h2>Label a pair</h2><table>{rows}</table>"
         f"<p>{e(WALKTHROUGH)}</p></body></html>\n"
@@ -131,5 +139,5 @@ async def home(request: Request) -> Response:
     base = str(request.base_url).rstrip("/")
     media_type = choose_media_type(request.headers.get("accept"))
     render = {"text/html": _as_html, "application/json": _as_json}.get(media_type, _as_text)
-    body = render(base, root)
+    body = render(base, root, request.app.state.fapl.settings.ui_url)
     return Response(body, media_type=media_type, headers={"Vary": "Accept"})

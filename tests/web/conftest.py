@@ -206,15 +206,33 @@ class Pages:
         return out
 
 
-@pytest.fixture
-def pages(browser, ui) -> Iterator[Pages]:
-    p = Pages(browser=browser, base_url=ui.url)
-    yield p
+def _check_local(p: Pages) -> None:
     for ctx in p.contexts:
         ctx.close()
     # The page must make no request outside the machine (viser's client ships in its wheel).
     assert p.requests, "no request was recorded"
     assert p.outside() == [], f"requests left the machine: {p.outside()[:5]}"
+
+
+@pytest.fixture
+def pages(browser, ui) -> Iterator[Pages]:
+    p = Pages(browser=browser, base_url=ui.url)
+    yield p
+    _check_local(p)
+
+
+@pytest.fixture
+def pages_in(browser) -> Iterator[object]:
+    """``pages_in(ui_url)``: :class:`Pages` for a UI the test started itself."""
+    made: list[Pages] = []
+
+    def make(url: str) -> Pages:
+        made.append(Pages(browser=browser, base_url=url))
+        return made[-1]
+
+    yield make
+    for p in made:
+        _check_local(p)
 
 
 @pytest.fixture
