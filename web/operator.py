@@ -83,11 +83,17 @@ class RunsTab(_Refreshing):
         self.table = gui.add_markdown("Loading runs ...")
         self.note = gui.add_markdown(" ")
         with gui.add_folder("Launch a training job"):
-            self.kind = gui.add_dropdown("Algorithm", options=JOB_KINDS, initial_value="fapl")
+            # The main fields of trainer.config.TrainConfig, sent as the job's config.
+            self.kind = gui.add_dropdown("Job kind", options=JOB_KINDS, initial_value="fapl")
+            self.reward = gui.add_dropdown(
+                "Reward", options=("handcrafted", "entropy"), initial_value="handcrafted"
+            )
+            self.preset = gui.add_dropdown(
+                "Scenario", options=("fapl", "crowdnav"), initial_value="fapl"
+            )
             self.humans = gui.add_number("Humans", initial_value=5, min=0, max=30, step=1)
             self.episodes = gui.add_number("Episodes", initial_value=2000, min=1, step=1)
             self.demos = gui.add_number("Demonstrations", initial_value=100, min=0, step=1)
-            self.labels = gui.add_number("Label budget", initial_value=1000, min=0, step=1)
             self.seed = gui.add_number("Seed", initial_value=0, min=0, step=1)
             launch = gui.add_button("Launch", color="green")
         with gui.add_folder("Cancel a job"):
@@ -155,10 +161,12 @@ class RunsTab(_Refreshing):
 
     def _launch(self) -> None:
         config = {
+            "algo": "sac",
+            "reward": self.reward.value,
+            "preset": self.preset.value,
             "humans": int(self.humans.value),
             "episodes": int(self.episodes.value),
             "demos": int(self.demos.value),
-            "label_budget": int(self.labels.value),
             "seed": int(self.seed.value),
         }
         try:
