@@ -148,6 +148,7 @@ def measure_cpu(browser, ui_url: str, ui_pid: int, tokens: list[str], seconds: f
     for page in pages:
         page.wait_for_function("() => /Pair \\d+ —/.test(document.body.innerText)", timeout=60_000)
         page.get_by_text("Loop", exact=True).click()  # replay on loop: steady playback
+        page.get_by_role("button", name="Restart").click()  # playing, whatever it did so far
     time.sleep(1.0)
 
     def window() -> float:
