@@ -100,6 +100,11 @@ def test_a_rater_labels_ten_pairs_by_keyboard_alone(service, ui, pages, seed_pai
     assert "token" not in page.url
 
 
+@pytest.mark.parametrize(
+    "service_db_url",
+    ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)],
+    indirect=True,
+)
 def test_two_raters_at_once_never_exceed_k_nor_see_a_pair_twice(
     service, ui, pages, seed_pairs, add_rater
 ):
