@@ -349,3 +349,45 @@ def test_a_closed_tab_releases_its_pair(service, ui, pages, seed_pairs, add_rate
     assert p.current is None and p.skipped == 1  # back in the pool for the others
     other = service.client(add_rater("jay"))
     assert other.next_pair().query_id == held
+
+
+def test_an_answer_the_service_never_acknowledged_is_sent_again_and_stored_once(
+    service, browser, pages_in, seed_pairs, add_rater
+):
+    import httpx
+
+    from web.app import WebApp
+
+    class LoseAnswers(httpx.BaseTransport):
+        """The first ``n`` answers to POST /judgements are lost after the judgement was
+        sent (and stored): the UI cannot know whether it was."""
+
+        def __init__(self, n: int) -> None:
+            self.inner, self.n, self.sent = httpx.HTTPTransport(), n, 0
+
+        def handle_request(self, request):
+            response = self.inner.handle_request(request)
+            if request.method == "POST" and request.url.path.endswith("/judgements"):
+                self.sent += 1
+                if self.n > 0:
+                    self.n -= 1
+                    response.read()
+                    raise httpx.ReadError("connection reset")
+            return response
+
+    seed_pairs(2)
+    transport = LoseAnswers(3)  # more than the UI's immediate retries: it waits and retries
+    app = WebApp(service.url, port=0, transport=transport)
+    try:
+        page = pages_in(app.url).open(add_rater("kim"))
+        first = wait_pair(page)
+        answer(page, "right")
+        wait_text(page, "Could not reach the service")
+        wait_text(page, f"Stored ✓ pair {first}", timeout=20)
+        wait_pair(page, not_id=first)
+        got = stored(service)
+        assert [len(got[q]) for q in got] == [1] and first in got
+        assert transport.sent == 4
+        assert "1 labelled this session" in body(page)
+    finally:
+        app.stop()
