@@ -133,8 +133,8 @@ class WebApp:
         self._seed_lock = threading.Lock()
         self.ticks = 0
         self.server = make_viser_server(host, port, label="fapl labelling")
+        self.server.gui.main_panel.dock_right()  # the controls beside the scene, not over it
         self.server.gui.configure_theme(
-            control_layout="fixed",
             control_width="large",
             show_share_button=False,
             dark_mode=False,
@@ -252,13 +252,11 @@ class WebApp:
             if close is not None:
                 close()
         held = tab.label.held_pair() if tab.label is not None else None
-        if held is not None:
-            with self._lock:
-                self._pending_release[tab.me.id] = (
-                    held,
-                    self._clock() + self.release_grace,
-                    tab.api,
-                )
+        if held is None:
+            tab.api.close()
+            return
+        with self._lock:
+            self._pending_release[tab.me.id] = (held, self._clock() + self.release_grace, tab.api)
 
     def _release_due(self, now: float) -> None:
         with self._lock:
@@ -266,6 +264,9 @@ class WebApp:
             for rid, _ in due:
                 del self._pending_release[rid]
         for rid, (query_id, _, api) in due:
+            if self._shown_elsewhere(rid, query_id):  # a reload that connected first
+                api.close()
+                continue
 
             def release(api=api, query_id=query_id, rid=rid) -> None:
                 try:
@@ -273,8 +274,22 @@ class WebApp:
                     log.info("released pair %s of rater %s (tab closed)", query_id, rid)
                 except (ApiError, ApiUnreachable) as exc:
                     log.info("could not release pair %s of rater %s: %s", query_id, rid, exc)
+                finally:
+                    api.close()
 
             self.executor.submit(release).add_done_callback(_report)
+
+    def _shown_elsewhere(self, rater_id: int, query_id: int) -> bool:
+        """Whether an open tab of ``rater_id`` shows ``query_id`` (then it stays leased)."""
+        with self._lock:
+            tabs = list(self.tabs.values())
+        return any(
+            t.me is not None
+            and t.me.id == rater_id
+            and t.label is not None
+            and t.label.held_pair() == query_id
+            for t in tabs
+        )
 
     # -- the playback thread --------------------------------------------------------------
 
