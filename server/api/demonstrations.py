@@ -16,20 +16,19 @@ import hashlib
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter
-from fastapi.responses import JSONResponse
+from fastapi import APIRouter, Response
 from pydantic import BaseModel, Field
 
 from envsim.demonstration import Demonstration
 from server import registry
-from server.api import schemas
-from server.api.deps import Ctx, RaterUser, StrictQueryRoute
+from server.api import respond, schemas
+from server.api.deps import Ctx, RaterUser, StrictRoute
 from server.api.errors import ERROR_RESPONSES
 from server.errors import InvalidInput
 from server.store.demos import demonstration_segments
 from server.store.errors import DuplicateSegmentError
 
-router = APIRouter(tags=["rater"], responses=ERROR_RESPONSES, route_class=StrictQueryRoute)
+router = APIRouter(tags=["rater"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
 MAX_DEMO_STEPS = 4000  # 1000 s at the paper's 0.25 s step: far beyond any time limit
 
@@ -96,9 +95,6 @@ def store_demonstration(body: DemonstrationIn, user: RaterUser, ctx: Ctx):
         for s in segments
     ]
     now = ctx.clock()
-    ctx.db.run_write(
-        lambda session: registry.register_segments(session, specs, actor_id=user.id, now=now)
-    )
     out = DemonstrationOut(
         run=run,
         segments=[s.segment_id for s in segments],
@@ -106,4 +102,9 @@ def store_demonstration(body: DemonstrationIn, user: RaterUser, ctx: Ctx):
         outcome=demo.outcome,
         created=created,
     )
-    return JSONResponse(out.model_dump(), status_code=201 if created else 200)
+
+    def register(session) -> Response:  # the answer is built inside the write
+        registry.register_segments(session, specs, actor_id=user.id, now=now)
+        return respond.encode(out, 201 if created else 200)
+
+    return ctx.db.run_write(register)

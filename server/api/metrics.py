@@ -9,24 +9,24 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query
+from fastapi import APIRouter, Response
 from pydantic import BaseModel, Field
 from sqlalchemy import insert, select
 
-from server.api import schemas
-from server.api.deps import Ctx, OperatorUser, StrictQueryRoute
+from server.api import respond, schemas
+from server.api.deps import Ctx, Cursor, OperatorUser, PathId, StrictRoute, limit_param
 from server.api.errors import ERROR_RESPONSES
 from server.db.models import Run, RunMetric
 from server.errors import NotFound
 
-router = APIRouter(tags=["trainer"], responses=ERROR_RESPONSES, route_class=StrictQueryRoute)
+router = APIRouter(tags=["runs"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
-RunId = Annotated[int, Path(ge=1, le=schemas.INT32_MAX)]
+RunId = PathId
 NOT_FOUND = {404: {"model": schemas.ErrorBody}}
 
 
 class MetricPointIn(schemas.Request):
-    step: Annotated[int, Field(ge=0, le=schemas.INT32_MAX)]
+    step: schemas.Count
     name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[a-z0-9_.]+$")]
     value: Annotated[float, Field(allow_inf_nan=False)]
 
@@ -57,17 +57,17 @@ def _check_run(session, run_id: int) -> None:
 
 
 @router.post("/runs/{run_id}/metrics", response_model=MetricsAdded, responses=NOT_FOUND)
-def report_metrics(run_id: RunId, body: MetricsIn, user: OperatorUser, ctx: Ctx):
+def report_metrics(run_id: RunId, body: MetricsIn, user: OperatorUser, ctx: Ctx) -> Response:
     """Add points to a run's learning curves (all or none)."""
     now = ctx.clock()
     rows = [{"run_id": run_id, "at": now, **p.model_dump()} for p in body.points]
 
-    def add(session) -> int:
+    def add(session) -> Response:  # the answer is built inside the write (server.api.respond)
         _check_run(session, run_id)
         session.execute(insert(RunMetric), rows)
-        return len(rows)
+        return respond.encode(MetricsAdded(added=len(rows)))
 
-    return MetricsAdded(added=ctx.db.run_write(add))
+    return ctx.db.run_write(add)
 
 
 @router.get("/runs/{run_id}/metrics", response_model=MetricsPage, responses=NOT_FOUND)
@@ -75,8 +75,8 @@ def read_metrics(
     run_id: RunId,
     user: OperatorUser,
     ctx: Ctx,
-    after: Annotated[int, Query(ge=0, le=schemas.INT32_MAX, description="cursor")] = 0,
-    limit: Annotated[int, Query(ge=1, le=10_000)] = 5000,
+    after: Cursor = 0,
+    limit: limit_param(10_000) = 5000,
 ):
     """A run's learning-curve points with id > ``after``, oldest first."""
     with ctx.db.read() as session:

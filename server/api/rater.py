@@ -11,7 +11,7 @@ from pydantic import BaseModel, Field
 
 from server import assignment
 from server.api import convert, respond, schemas
-from server.api.deps import Ctx, PathId, RaterUser, StrictRoute, links
+from server.api.deps import Ctx, PathId, RaterUser, StrictRoute, limit_param, links
 from server.api.errors import ERROR_RESPONSES
 from server.api.replay import View, stream_segment, view_for
 
@@ -127,7 +127,7 @@ class Upcoming(BaseModel):
 
 
 @router.get("/pairs/upcoming", response_model=Upcoming)
-def upcoming(user: RaterUser, ctx: Ctx, limit: Annotated[int, Query(ge=1, le=10)] = 2) -> Upcoming:
+def upcoming(user: RaterUser, ctx: Ctx, limit: limit_param(10) = 2) -> Upcoming:
     """The segments of the next pairs you would likely get after the one you hold, so a UI
     can fetch their replay while you judge (the web UI's prefetch)."""
     with ctx.db.read() as session:

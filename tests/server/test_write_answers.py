@@ -60,6 +60,14 @@ def test_every_write_route_rolls_back_when_its_answer_fails(api, snapshot, monke
         }
 
     seg = {"episode": 0, "source": "policy", "start_step": 0, "length": 3, "store_file": "x"}
+    # A tele-op episode (synthetic steps) for POST /demonstrations, which writes the store.
+    import numpy as np
+
+    from server.store.synthetic import random_records
+
+    api.client.app.state.fapl.settings.store_dir.mkdir(parents=True, exist_ok=True)
+    steps = [r.to_json() for r in random_records(np.random.default_rng(0), 4, 2)]
+    point = {"step": 0, "name": "success_rate", "value": 0.5}
     # (method, route, concrete path, headers, body or a function making it): each writes.
     cases = [
         ("POST", "/pairs/next", "/pairs/next", bob, None),
@@ -71,6 +79,8 @@ def test_every_write_route_rolls_back_when_its_answer_fails(api, snapshot, monke
         ("POST", "/jobs", "/jobs", op, {"kind": "apl", "config": {"seed": 1}}),
         ("POST", "/jobs/claim", "/jobs/claim", op, {"worker": "w1"}),
         ("POST", "/runs/{run_id}/status", f"/runs/{job}/status", op, {"status": "running", "message": "x"}),
+        ("POST", "/runs/{run_id}/metrics", f"/runs/{job}/metrics", op, {"points": [point]}),
+        ("POST", "/demonstrations", "/demonstrations", ann, {"steps": steps}),
         ("POST", "/jobs/{job_id}/cancel", f"/jobs/{job}/cancel", op, None),
         ("POST", "/raters", "/raters", api.admin, {"name": "carol"}),
         ("POST", "/raters/{rater_id}/disable", f"/raters/{bob_id}/disable", api.admin, None),
