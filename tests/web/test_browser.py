@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from webfixtures import *  # noqa: F403  (the fixtures: see webfixtures.py)
 
 from server.client import label_for
 from web.labelling import MIN_WATCH_SECONDS

@@ -7,6 +7,7 @@ import httpx
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from webfixtures import *  # noqa: F403  (the fixtures: see webfixtures.py)
 
 from server.client import (
     ApiClient,

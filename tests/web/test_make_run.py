@@ -10,6 +10,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+from webfixtures import *  # noqa: F403  (the fixtures: see webfixtures.py)
+
 REPO = Path(__file__).resolve().parents[2]
 
 

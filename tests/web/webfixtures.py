@@ -1,5 +1,9 @@
 """Fixtures for the web UI's tests: a real API server, a real viser UI, a real browser.
 
+The test modules here take them with ``from webfixtures import *``: a ``conftest.py`` would
+be imported under the module name ``conftest``, which tests/server's conftest (imported by
+name there) already holds.
+
 - ``service``: the labelling service (``server.api.create_app``) served by uvicorn on a free
   loopback port in a thread, over a migrated database (SQLite, or PostgreSQL with the
   ``postgresql`` parameter) and a real segment store, with an admin token;
