@@ -22,7 +22,9 @@ layer as one batched matmul), and an explicit ``precision`` option:
 "fp32" (default, exact) or "bf16" (weights and activations rounded to bfloat16, float32
 accumulation inside oneDNN; on the 2-core AVX512-BF16 dev machine 1M transitions took 2.5 s
 instead of 4.8 s, with rewards at most 1.7e-3 from float32's; bench/trainer.py measures
-both). The preference loss and training come with the active-reward-learning issue.
+both). "bf16" needs a CPU with native bfloat16 (:mod:`trainer.capability`): elsewhere it is
+refused with a ``ValueError`` naming the missing flag, and ``backend="auto"`` picks oneDNN
+only where :mod:`trainer.capability` found that it runs.
 """
 
 from __future__ import annotations
@@ -32,18 +34,34 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from trainer import capability
 from trainer.buffers import Events, RewardFn
 from trainer.sac import StackedMLP
 
-__all__ = ["RewardEnsemble"]
-
-
-def _onednn_available() -> bool:
-    """oneDNN's fused linear+activation op exists in this torch build (CPU)."""
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+__all__ = ["RewardEnsemble", "choose_backend"]
 
 
 _PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+def choose_backend(backend: str, precision: str) -> str:
+    """The kernels :meth:`RewardEnsemble.predict` runs for ``backend`` / ``precision``.
+
+    "auto" is "onednn" where oneDNN's fused kernel runs here (float32 always does where
+    oneDNN exists; bfloat16 only with native bf16, :mod:`trainer.capability`), else "aten".
+    An explicit choice this machine cannot run raises ``ValueError`` naming what is missing.
+    """
+    if backend not in ("auto", "onednn", "aten"):
+        raise ValueError(f"backend must be 'auto', 'onednn' or 'aten', got {backend!r}")
+    if precision not in _PRECISIONS:
+        raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, got {precision!r}")
+    if precision == "bf16":
+        capability.require_bf16("RewardEnsemble.predict(precision='bf16')")
+    if backend == "auto":
+        return "onednn" if capability.capabilities().onednn else "aten"
+    if backend == "onednn":
+        capability.require_onednn("RewardEnsemble.predict(backend='onednn')")
+    return backend
 
 
 class RewardEnsemble(nn.Module):
@@ -124,16 +142,10 @@ class RewardEnsemble(nn.Module):
         "onednn" runs each layer as oneDNN's fused linear + LeakyReLU kernel (the CPU op
         torch.compile emits; about 1.4x faster than "aten" in float32 here, where torch's
         float32 GEMM is MKL's AVX2 path), "aten" as batched matmuls of all members;
-        "auto" picks "onednn" when torch has it (CPU tensors).
+        "auto" picks what runs here (:func:`choose_backend`); "bf16" without native bfloat16
+        on this CPU, or "onednn" where it cannot run, is a ``ValueError``.
         """
-        if backend not in ("auto", "onednn", "aten"):
-            raise ValueError(f"backend must be 'auto', 'onednn' or 'aten', got {backend!r}")
-        if backend == "auto":
-            backend = "onednn" if _onednn_available() else "aten"
-        elif backend == "onednn" and not _onednn_available():
-            raise ValueError("backend 'onednn' is not available in this torch build")
-        if precision not in _PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, got {precision!r}")
+        backend = choose_backend(backend, precision)
         if reduce not in ("mean", "none"):
             raise ValueError(f"reduce must be 'mean' or 'none', got {reduce!r}")
         if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
@@ -209,6 +221,7 @@ class RewardEnsemble(nn.Module):
 
     def as_reward_fn(self, *, precision: str = "fp32", chunk_size: int = 4096) -> RewardFn:
         """A :data:`trainer.buffers.RewardFn` for ``ReplayBuffer.relabel``: r = mean_m r_m(s, a)."""
+        choose_backend("auto", precision)  # refuse what cannot run now, not mid-relabel
 
         def reward_fn(
             obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, events: Events

@@ -36,7 +36,8 @@ the critic and alpha from before this step. Only the encoder passes of s and s' 
 Precision: float32 throughout by default. ``matmul_precision="bfloat16"`` runs the
 networks' matrix products under bfloat16 autocast (parameters, gradients, Adam, the
 log-densities and the TD targets stay float32); it is an explicit speed/precision trade
-measured in bench/trainer.py.
+measured in bench/trainer.py, and needs a CPU with native bfloat16 (:mod:`trainer.capability`;
+building the agent elsewhere raises a ``ValueError`` naming the missing flag).
 
 Randomness comes from two ``torch.Generator`` seeded from ``seed``: one for update noise,
 one for ``act`` (so evaluating a policy never changes the training noise stream). Both are
@@ -56,6 +57,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from trainer import capability
 from trainer.encoder import make_encoder
 from trainer.obs import V_MAX, ObsSpec
 
@@ -129,7 +131,8 @@ class SACConfig:
     """"float32" (exact, the default) or "bfloat16": the networks' matrix products run under
     bfloat16 autocast (weights, Adam and every loss stay float32; network outputs are cast
     back before the log-densities and TD targets). About 1.7x faster matmuls on CPUs with
-    AVX512-BF16, at ~0.4% relative rounding of each layer's output."""
+    AVX512-BF16, at ~0.4% relative rounding of each layer's output. Needs native bfloat16
+    (:func:`trainer.capability.require_bf16`, checked when the agent is built)."""
 
     def __post_init__(self) -> None:
         def bad(name: str, expected: str) -> ValueError:
@@ -409,6 +412,8 @@ class SAC:
         self.optimizer = torch.optim.Adam(groups, fused=True)
 
         self._bf16 = c.matmul_precision == "bfloat16"
+        if self._bf16:
+            capability.require_bf16("SACConfig.matmul_precision='bfloat16'")
         self._update_gen = torch.Generator(self.device).manual_seed(update_seed)
         self._act_gen = torch.Generator(self.device).manual_seed(act_seed)
         self.num_updates = 0

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from trainer import capability
 from trainer.buffers import ReplayBuffer, Source
-from trainer.reward_model import RewardEnsemble
+from trainer.reward_model import RewardEnsemble, choose_backend
 
 OBS, ACT = 60, 2
 
@@ -17,6 +18,17 @@ def data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return rng.normal(0, 3, (n, OBS)).astype(np.float32), rng.uniform(-1, 1, (n, ACT)).astype(
         np.float32
     )
+
+
+HERE = capability.detect()
+needs_onednn = pytest.mark.skipif(
+    not HERE.onednn, reason=f"oneDNN's fused linear kernel does not run here: {HERE.describe()}"
+)
+needs_bf16 = pytest.mark.skipif(
+    not HERE.bf16,
+    reason=f"no native bfloat16 (avx512_bf16 / amx_bf16) on this CPU: {HERE.describe()};"
+    " test_bf16_without_native_support_is_refused and the forced aten test stand in",
+)
 
 
 def reference(model: RewardEnsemble, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -40,7 +52,7 @@ def test_architecture_is_three_hidden_layers_of_256_leaky_relu():
     assert model.net.activation == "leaky_relu" and model.members == 3
 
 
-@pytest.mark.parametrize("backend", ["aten", "onednn"])
+@pytest.mark.parametrize("backend", ["aten", pytest.param("onednn", marks=needs_onednn)])
 @pytest.mark.parametrize("chunk_size", [1, 7, 32768])
 def test_predict_equals_the_member_networks(chunk_size, backend):
     model = RewardEnsemble(OBS, ACT, seed=1)
@@ -57,8 +69,7 @@ def test_predict_equals_the_member_networks(chunk_size, backend):
     assert not np.allclose(members[0], members[1])  # members are independent
 
 
-@pytest.mark.parametrize("backend", ["aten", "onednn"])
-def test_bf16_is_an_explicit_approximation(backend):
+def check_bf16_approximates_fp32(backend: str) -> None:
     model = RewardEnsemble(OBS, ACT, seed=2)
     obs, actions = data(2000, seed=3)
     exact = model.predict(obs, actions)
@@ -67,6 +78,47 @@ def test_bf16_is_an_explicit_approximation(backend):
     assert 0 < err < 0.05
     with pytest.raises(ValueError, match="precision"):
         model.predict(obs, actions, precision="fp16")
+
+
+def test_bf16_is_an_explicit_approximation_forced_on_aten():
+    """Runs on every CPU: where bf16 is not native, aten emulates it (what forcing allows)."""
+    with capability.forced(bf16=True):
+        check_bf16_approximates_fp32("aten")
+
+
+@needs_bf16
+@pytest.mark.parametrize("backend", ["auto", "onednn"])
+def test_bf16_oneDNN_kernel_is_an_explicit_approximation(backend):
+    assert choose_backend(backend, "bf16") == "onednn"
+    check_bf16_approximates_fp32(backend)
+
+
+def test_bf16_without_native_support_is_refused_naming_the_flag():
+    model = RewardEnsemble(OBS, ACT, seed=2)
+    obs, actions = data(10)
+    with capability.forced(bf16=False):
+        for backend in ("auto", "aten", "onednn"):
+            with pytest.raises(ValueError, match="avx512_bf16 or amx_bf16"):
+                model.predict(obs, actions, precision="bf16", backend=backend)
+        with pytest.raises(ValueError, match="avx512_bf16"):
+            model.as_reward_fn(precision="bf16")
+        assert model.predict(obs, actions).shape == (10,)  # float32 still runs
+
+
+def test_auto_backend_follows_the_detector():
+    model = RewardEnsemble(OBS, ACT, seed=1)
+    obs, actions = data(30)
+    ref = reference(model, obs, actions).mean(0)
+    with capability.forced(onednn=False, bf16=False):
+        assert choose_backend("auto", "fp32") == "aten"
+        np.testing.assert_allclose(model.predict(obs, actions), ref, rtol=1e-4, atol=1e-5)
+        with pytest.raises(ValueError, match="oneDNN"):
+            model.predict(obs, actions, backend="onednn")
+    with capability.forced(onednn=True):
+        assert choose_backend("auto", "fp32") == "onednn"
+    with capability.forced(onednn=True, bf16=True):
+        assert choose_backend("auto", "bf16") == "onednn"
+        assert choose_backend("aten", "bf16") == "aten"
 
 
 def test_relabels_a_buffer_and_is_seeded():

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from trainer import capability
 from trainer.buffers import ReplayBatch
 from trainer.obs import ObsSpec
 from trainer.sac import METRIC_KEYS, SAC, SACConfig, squashed_sample
@@ -140,8 +141,17 @@ def test_polyak_update_of_the_targets():
         torch.testing.assert_close(tgt, 0.9 * old + 0.1 * online)
 
 
+@pytest.fixture
+def native_bf16():
+    """bfloat16 allowed whatever this CPU (emulated where it lacks avx512_bf16: slower, same math)."""
+    with capability.forced(bf16=True):
+        yield
+
+
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_one_step_bandit_q_converges_to_the_reward_and_the_policy_to_its_peak(precision):
+def test_one_step_bandit_q_converges_to_the_reward_and_the_policy_to_its_peak(
+    precision, native_bf16
+):
     """A single terminal step with r(a) = 1 - |a - a*|^2: Q(s, a) -> r(a), pi -> a*."""
     spec = ObsSpec(0)
     cfg = SACConfig(
@@ -285,8 +295,16 @@ def test_from_dict_rejects_unknown_fields_and_constructor_checks():
         SAC(ObsSpec(1), 2, seed=-1)
 
 
+def test_bfloat16_without_native_support_is_refused_naming_the_flag():
+    with capability.forced(bf16=False):
+        cfg = SACConfig(matmul_precision="bfloat16")  # a config may travel to another machine
+        with pytest.raises(ValueError, match="matmul_precision.*avx512_bf16 or amx_bf16"):
+            SAC(ObsSpec(2), 2, cfg, seed=0)
+        SAC(ObsSpec(2), 2, SACConfig(), seed=0)  # float32 runs everywhere
+
+
 @pytest.mark.parametrize("encoder", ["flat", "attention"])
-def test_bfloat16_matmuls_approximate_the_float32_losses(encoder):
+def test_bfloat16_matmuls_approximate_the_float32_losses(encoder, native_bf16):
     spec = ObsSpec(3)
     batch = random_batch(spec, 64, seed=4)
     noise = torch.randn(2, 64, 2, generator=torch.Generator().manual_seed(5))
