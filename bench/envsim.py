@@ -49,6 +49,8 @@ import numpy as np
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
+from fapl.machine import cpu_info  # noqa: E402
+
 HUMANS = (5, 10, 15)
 TIME_STEP = 0.25
 CIRCLE_RADIUS = 4.0
@@ -410,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         "repeats": args.repeats,
         "clock": "process CPU time (steps per CPU-second, single-threaded)",
         "python": platform.python_version(),
-        "cpus": os.cpu_count(),
+        **cpu_info(),
     }
     for n in args.humans:
         reset_time = [0.0]

@@ -64,6 +64,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # run as `python bench/server.py` from a checkout
 
+from fapl.machine import cpu_info  # noqa: E402
+
 DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 TARGET_P99_SUBMIT_MS = 100.0
 # Issue 3 (SQLite) and issue 8 (PostgreSQL, a first-class backend).
@@ -537,6 +539,7 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
     correct = lost == 0 and duplicated == 0 and mismatched == 0 and over_k == 0
     return {
         "backend": name,
+        **cpu_info(),
         "judgements_per_s": rate,
         "p50_next_ms": ms(next_ms, 50),
         "p99_next_ms": ms(next_ms, 99),
@@ -649,7 +652,10 @@ def main(argv: list[str] | None = None) -> int:
                     pg = PostgresDatabase(args.pg_url)
                 except Exception as exc:  # no server here: say so and go on with the rest
                     reason = f"cannot create a scratch database on {args.pg_url}: {exc}"
-                    print(json.dumps({"backend": name, "skipped": reason[:500]}), flush=True)
+                    print(
+                        json.dumps({"backend": name, **cpu_info(), "skipped": reason[:500]}),
+                        flush=True,
+                    )
                     continue
                 try:
                     result = bench_backend(name, pg.url, store, segments, args, work)

@@ -42,6 +42,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from fapl.machine import cpu_info  # noqa: E402
+
 # In the page: the time of the last keydown, and the time the page's text first named a
 # pair other than the one shown at that keydown, plus two animation frames.
 PROBE = """
@@ -64,16 +66,6 @@ PROBE = """
 
 def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def proc_cpu_seconds(pid: int) -> float:
@@ -249,8 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     p95 = float(np.percentile(lat, 95))
     out = {
         "bench": "web",
-        "cpu": cpu_name(),
-        "cpus": os.cpu_count(),
+        **cpu_info(),
         "python": platform.python_version(),
         "browser": "Debian chromium, headless, software WebGL",
         "pairs": args.pairs,
