@@ -350,28 +350,53 @@ class ReplayBuffer:
 
     # -------------------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
-        """The stored rows (oldest first, copies) and the buffer's shape, for checkpoints."""
-        order = self._order()
-        state: dict[str, Any] = {c: getattr(self, c)[order].copy() for c in _COLUMNS}
+        """The stored rows in their physical layout (copies), ``pos``, ``full`` and the shape.
+
+        Rows are saved as stored, not oldest first: :meth:`sample` (and every caller that
+        draws row indices, e.g. the entropy reward) indexes physical rows, so a restored
+        buffer must put each row back where it was for the same generator to draw the same
+        transitions after a wrap.
+        """
+        n = len(self)
+        state: dict[str, Any] = {c: getattr(self, c)[:n].copy() for c in _COLUMNS}
         state.update(
-            capacity=self.capacity, obs_dim=self.obs_dim, action_dim=self.action_dim, name=self.name
+            capacity=self.capacity,
+            obs_dim=self.obs_dim,
+            action_dim=self.action_dim,
+            name=self.name,
+            pos=self.pos,
+            full=self.full,
         )
         return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore :meth:`state_dict` output into this (same-shaped) buffer."""
+        """Restore :meth:`state_dict` output into this (same-shaped) buffer.
+
+        A state without ``pos`` (checkpoints of format 1 written before the layout was kept)
+        holds its rows oldest first; they are restored from row 0, which keeps every row
+        but not a wrapped buffer's physical order.
+        """
         shape = (int(state["capacity"]), int(state["obs_dim"]), int(state["action_dim"]))
         if shape != (self.capacity, self.obs_dim, self.action_dim):
             raise ValueError(
                 f"{self.name}: state has (capacity, obs_dim, action_dim) {shape}, buffer has "
                 f"{(self.capacity, self.obs_dim, self.action_dim)}"
             )
-        self.clear()
         n = len(state["obs"])
+        if "pos" in state:
+            pos, full = int(state["pos"]), bool(state["full"])
+        else:
+            pos, full = n % self.capacity, n == self.capacity
+        if (full and n != self.capacity) or (not full and pos != n) or not 0 <= pos < self.capacity:
+            raise ValueError(
+                f"{self.name}: inconsistent state: {n} rows with pos={pos}, full={full} in a "
+                f"buffer of capacity {self.capacity}"
+            )
+        self.clear()
         for c in _COLUMNS:
             getattr(self, c)[:n] = state[c]
-        self.pos = n % self.capacity
-        self.full = n == self.capacity
+        self.pos = pos
+        self.full = full
 
 
 def _to_batch(obs, actions, next_obs, rewards, terminated, truncated, device) -> ReplayBatch:

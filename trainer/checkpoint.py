@@ -6,7 +6,8 @@ gives bit for bit the run an uninterrupted process would have produced:
     file          content
     agent.pt      SAC.state_dict(): actor, critics, target critics, encoders, Adam state,
                   log(alpha), both torch noise generators, update count (torch.save)
-    buffers.npz   every column of EB and B (rows oldest first), as ReplayBuffer.state_dict()
+    buffers.npz   every column of EB and B (rows as stored, with pos and full), as
+                  ReplayBuffer.state_dict()
     state.pkl     the vector env object itself (worlds, per-world numpy Generators, queued
                   cases, autoreset flags), the loop's current observation, the loop state
                   (counters, per-world episode bookkeeping, the numpy Generator's state)

@@ -50,7 +50,9 @@ def test_add_len_and_ring_overwrite():
     fill(buf, 5, start=5)  # wraps: rows 8, 9 overwrite rows 0, 1
     assert len(buf) == 8 and buf.full and buf.pos == 2
     np.testing.assert_array_equal(buf.obs[:, 0], [8, 9, 2, 3, 4, 5, 6, 7])
-    assert buf.state_dict()["obs"][:, 0].tolist() == [2, 3, 4, 5, 6, 7, 8, 9]  # oldest first
+    state = buf.state_dict()  # the physical layout, not oldest first
+    assert state["obs"][:, 0].tolist() == [8, 9, 2, 3, 4, 5, 6, 7]
+    assert (state["pos"], state["full"]) == (2, True)
 
 
 def test_add_validates_input():
@@ -181,14 +183,58 @@ def test_state_dict_round_trip():
     fill(buf, 5, start=6)
     other = ReplayBuffer(8, OBS, ACT, name="EB")
     other.load_state_dict(buf.state_dict())
-    assert len(other) == len(buf) == 8 and other.full
+    assert len(other) == len(buf) == 8 and other.full and other.pos == buf.pos == 3
     mine, theirs = buf.state_dict(), other.state_dict()
     assert mine.keys() == theirs.keys()
     for key, value in mine.items():
         np.testing.assert_array_equal(theirs[key], value, err_msg=key)
-    assert mine["obs"][:, 0].tolist() == [3, 4, 5, 6, 7, 8, 9, 10]  # oldest first
+    assert mine["obs"][:, 0].tolist() == [8, 9, 10, 3, 4, 5, 6, 7]  # as stored
+    fill(buf, 2, start=11)  # both go on writing into the same rows
+    fill(other, 2, start=11)
+    np.testing.assert_array_equal(other.obs, buf.obs)
     with pytest.raises(ValueError, match="capacity"):
         ReplayBuffer(9, OBS, ACT).load_state_dict(buf.state_dict())
+    bad = dict(buf.state_dict(), full=False)
+    with pytest.raises(ValueError, match="inconsistent"):
+        ReplayBuffer(8, OBS, ACT).load_state_dict(bad)
+
+
+@pytest.mark.parametrize("adds", [3, 8, 11, 16, 19])
+def test_sampling_after_a_round_trip_draws_the_same_rows(adds):
+    """The issue's case (8 rows after 11 adds) and around it: before, at and past a wrap."""
+    buf = ReplayBuffer(8, OBS, ACT, name="EB")
+    for start in range(0, adds, 5):
+        fill(buf, min(5, adds - start), start=start)
+    other = ReplayBuffer(8, OBS, ACT, name="EB")
+    other.load_state_dict(buf.state_dict())
+    a = buf.sample(64, np.random.default_rng(5))
+    b = other.sample(64, np.random.default_rng(5))
+    for name, x, y in zip(ReplayBatch._fields, a, b, strict=True):
+        assert torch.equal(x, y), name
+    rng_a, rng_b = np.random.default_rng(6), np.random.default_rng(6)
+    small = ReplayBuffer(5, OBS, ACT, name="B")
+    fill(small, 4, start=100)
+    fill(small, 3, start=104)  # wrapped too
+    small_copy = ReplayBuffer(5, OBS, ACT, name="B")
+    small_copy.load_state_dict(small.state_dict())
+    u = sample_union([buf, small], 64, rng_a)
+    v = sample_union([other, small_copy], 64, rng_b)
+    for name, x, y in zip(ReplayBatch._fields, u, v, strict=True):
+        assert torch.equal(x, y), name
+
+
+def test_old_format_state_oldest_first_still_loads():
+    buf = ReplayBuffer(8, OBS, ACT, name="EB")
+    fill(buf, 6)
+    fill(buf, 5, start=6)
+    state = buf.state_dict()
+    order = np.r_[buf.pos : buf.capacity, 0 : buf.pos]
+    old = {k: (v[order] if isinstance(v, np.ndarray) else v) for k, v in state.items()}
+    del old["pos"], old["full"]
+    other = ReplayBuffer(8, OBS, ACT, name="EB")
+    other.load_state_dict(old)
+    assert other.full and other.pos == 0
+    np.testing.assert_array_equal(other.obs[:, 0], np.arange(3, 11))
 
 
 def _events(collision, goal, d) -> Events:
