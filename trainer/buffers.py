@@ -383,14 +383,16 @@ class ReplayBuffer:
                 f"{(self.capacity, self.obs_dim, self.action_dim)}"
             )
         n = len(state["obs"])
-        if "pos" in state:
-            pos, full = int(state["pos"]), bool(state["full"])
-        else:
+        if state.get("full", False):  # rows as stored; the next write goes to row pos
+            pos, full = int(state["pos"]), True
+            consistent = n == self.capacity and 0 <= pos < self.capacity
+        else:  # rows 0..n-1 oldest first (as is every old-format state): as n adds would
+            consistent = int(state.get("pos", n)) == n
             pos, full = n % self.capacity, n == self.capacity
-        if (full and n != self.capacity) or (not full and pos != n) or not 0 <= pos < self.capacity:
+        if not consistent:
             raise ValueError(
-                f"{self.name}: inconsistent state: {n} rows with pos={pos}, full={full} in a "
-                f"buffer of capacity {self.capacity}"
+                f"{self.name}: inconsistent state: {n} rows with pos={state.get('pos')}, "
+                f"full={state.get('full')} in a buffer of capacity {self.capacity}"
             )
         self.clear()
         for c in _COLUMNS:
