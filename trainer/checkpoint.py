@@ -35,7 +35,14 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["FORMAT_VERSION", "Checkpoint", "save_checkpoint", "load_checkpoint", "has_checkpoint"]
+__all__ = [
+    "FORMAT_VERSION",
+    "Checkpoint",
+    "save_checkpoint",
+    "load_checkpoint",
+    "has_checkpoint",
+    "read_meta",
+]
 
 FORMAT_VERSION = 1
 _DIR, _TMP, _OLD = "checkpoint", "checkpoint.tmp", "checkpoint.old"
@@ -110,18 +117,29 @@ def has_checkpoint(run_dir: str | os.PathLike[str]) -> bool:
     return (run / _DIR / "meta.json").is_file() or (run / _OLD / "meta.json").is_file()
 
 
+def _source(run: Path) -> Path:
+    src = run / _DIR
+    return src if (src / "meta.json").is_file() else run / _OLD
+
+
+def read_meta(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checkpoint's ``meta.json`` (format version, config, counters, logger state),
+    without loading the rest; ValueError when there is no checkpoint."""
+    run = Path(run_dir)
+    src = _source(run)
+    if not (src / "meta.json").is_file():
+        raise ValueError(f"no checkpoint in {str(run)!r} (expected {str(run / _DIR)!r})")
+    return json.loads((src / "meta.json").read_text())
+
+
 def load_checkpoint(run_dir: str | os.PathLike[str]) -> Checkpoint:
     """Read the checkpoint of ``run_dir`` (see the module docstring for which one).
 
     Raises ValueError when there is none or its format version is not this code's.
     """
     run = Path(run_dir)
-    src = run / _DIR
-    if not (src / "meta.json").is_file():
-        src = run / _OLD
-    if not (src / "meta.json").is_file():
-        raise ValueError(f"no checkpoint in {str(run)!r} (expected {str(run / _DIR)!r})")
-    meta = json.loads((src / "meta.json").read_text())
+    meta = read_meta(run)
+    src = _source(run)
     if meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"checkpoint {str(src)!r} has format version {meta.get('format_version')!r}; this "

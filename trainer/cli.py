@@ -11,11 +11,18 @@ Examples::
 Every option maps to a field of :class:`trainer.config.TrainConfig` (unset options keep
 its defaults). A bad value fails before anything runs, with exit code 2 and a message on
 stderr naming the field. Heavy imports (torch, the simulator) happen in the handler only.
+
+Ctrl-C (SIGINT) or SIGTERM: a checkpoint at the end of the current step, then exit code
+130 / 143 and the ``--resume`` command on stderr (:data:`_EPILOG`).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import shlex
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -46,12 +53,32 @@ _TOP = (
     "eval_episodes",
     "eval_first_case",
     "out",
+    "first_eval_at",
     "checkpoint_every",
+    "checkpoint_minutes",
     "log_every",
     "torch_threads",
 )
 _SAC = ("gamma", "tau", "encoder", "init_alpha", "hidden_sizes")
-_DISPLAY = ("tensorboard", "progress")
+_DISPLAY = ("tensorboard", "progress", "progress_every")
+
+_EPILOG = """\
+stopping and resuming:
+  Ctrl-C (SIGINT) or SIGTERM lets the current step finish, writes a checkpoint into
+  DIR/checkpoint/ and exits with code 130 (SIGINT) / 143 (SIGTERM), printing the command
+  that continues the run; a second Ctrl-C stops at once without one. Checkpoints are also
+  written every --checkpoint-minutes (5) and every --checkpoint-every episodes (1000), and
+  at the end. `fapl train --resume DIR` continues from the checkpoint and gives the same
+  result, bit for bit, as a run that never stopped; with it only --episodes (to extend
+  the run), --checkpoint-minutes, --checkpoint-every, --progress-every, --no-progress and
+  --no-tensorboard may be given.
+
+progress:
+  on a terminal a bar on stderr; otherwise (a log file, a job runner) a summary line every
+  --progress-every seconds (30). Either way a line announces each phase: demonstrations,
+  warm-up (random actions), training, every evaluation and its result, checkpoints. The
+  first evaluation comes after --first-eval-at episodes (100), then every --eval-every.
+"""
 
 
 def _sizes(text: str) -> tuple[int, ...]:
@@ -72,6 +99,8 @@ def register(subparsers: Any) -> None:
             "Train SAC with the handcrafted (Eq. 1) or the state-entropy reward. Unset options "
             "keep TrainConfig's defaults (in parentheses); see docs/trainer.md."
         ),
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     g = p.add_argument_group("run")
     g.add_argument("--algo", help="RL algorithm: sac (sac)")
@@ -153,6 +182,12 @@ def register(subparsers: Any) -> None:
         "--eval-every", dest="eval_every", type=int, help="episodes between evaluations (500)"
     )
     g.add_argument(
+        "--first-eval-at",
+        dest="first_eval_at",
+        type=int,
+        help="also evaluate once this many episodes finished, 0: not (100)",
+    )
+    g.add_argument(
         "--eval-episodes", dest="eval_episodes", type=int, help="test cases per evaluation (100)"
     )
     g.add_argument(
@@ -162,7 +197,13 @@ def register(subparsers: Any) -> None:
         "--checkpoint-every",
         dest="checkpoint_every",
         type=int,
-        help="episodes between checkpoints (1000)",
+        help="episodes between checkpoints, 0: not by episodes (1000)",
+    )
+    g.add_argument(
+        "--checkpoint-minutes",
+        dest="checkpoint_minutes",
+        type=float,
+        help="minutes between checkpoints, 0: not by time (5)",
     )
     g.add_argument(
         "--log-every", dest="log_every", type=int, help="updates between loss logs (1000)"
@@ -175,7 +216,18 @@ def register(subparsers: Any) -> None:
         help="do not write TensorBoard events",
     )
     g.add_argument(
-        "--no-progress", dest="progress", action="store_false", default=None, help="no progress bar"
+        "--no-progress",
+        dest="progress",
+        action="store_false",
+        default=None,
+        help="no progress output (bar, summary and phase lines)",
+    )
+    g.add_argument(
+        "--progress-every",
+        dest="progress_every",
+        type=float,
+        metavar="SECONDS",
+        help="seconds between summary lines when stderr is not a terminal (30)",
     )
     p.set_defaults(handler=_handle)
 
@@ -191,7 +243,7 @@ def _given(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, Any]:
 
 def build_config(args: argparse.Namespace) -> tuple[Any, bool]:
     """(TrainConfig, resume?) from parsed options; raises ValueError naming the field."""
-    from trainer.config import TrainConfig
+    from trainer.config import RESUMABLE_FIELDS, TrainConfig
     from trainer.sac import SACConfig
 
     top = _given(args, _TOP)
@@ -203,14 +255,13 @@ def build_config(args: argparse.Namespace) -> tuple[Any, bool]:
         path = Path(args.resume) / "config.json"
         if not path.is_file():
             raise ValueError(f"--resume: {str(args.resume)!r} holds no run (no config.json)")
-        import json
-
-        saved = TrainConfig.from_dict(json.loads(path.read_text()))
-        changed = sorted(k for k in [*top, *sac] if k not in ("episodes",))
+        saved = TrainConfig.from_saved(json.loads(path.read_text()))
+        changed = sorted(k for k in [*top, *sac] if k not in RESUMABLE_FIELDS)
         if changed:
+            allowed = ", ".join(_option(f) for f in sorted(RESUMABLE_FIELDS - {"out"}))
             raise ValueError(
-                f"TrainConfig.{changed[0]} cannot change when resuming (only --episodes, "
-                f"--no-progress and --no-tensorboard can); drop {', '.join('--' + c.replace('_', '-') for c in changed)}"
+                f"TrainConfig.{changed[0]} cannot change when resuming (only {allowed} can); "
+                f"drop {', '.join(_option(c) for c in changed)}"
             )
         return saved.replace(out=str(args.resume), **top, **display), True
     cfg = (
@@ -221,6 +272,41 @@ def build_config(args: argparse.Namespace) -> tuple[Any, bool]:
     if cfg.demos_from is not None and not Path(cfg.demos_from).exists():
         raise ValueError(f"TrainConfig.demos_from: {cfg.demos_from!r} does not exist")
     return cfg, False
+
+
+def _option(name: str) -> str:
+    return {"progress": "--no-progress", "tensorboard": "--no-tensorboard"}.get(
+        name, "--" + name.replace("_", "-")
+    )
+
+
+def _resume_command(out: str) -> str:
+    # The program as the user typed it when that was fapl (e.g. .venv/bin/fapl), so the
+    # printed command runs as pasted; "fapl" otherwise (python -m fapl, tests).
+    prog = sys.argv[0] if sys.argv and os.path.basename(sys.argv[0]) == "fapl" else "fapl"
+    return f"{shlex.quote(prog)} train --resume {shlex.quote(out)}"
+
+
+def _stopped(cfg: Any, signum: int, wrote: bool) -> int:
+    """Say where the run stopped and how to continue it; the exit code 128 + signum."""
+    from trainer.checkpoint import has_checkpoint, read_meta
+
+    name = signal.Signals(signum).name
+    if not has_checkpoint(cfg.out):
+        print(
+            f"fapl train: stopped by {name} before any checkpoint was written; nothing to resume",
+            file=sys.stderr,
+        )
+        return 128 + signum
+    counters = read_meta(cfg.out)["counters"]
+    at = f"episode {counters['episodes']}/{cfg.episodes} (transition {counters['global_step']})"
+    where = os.path.join(cfg.out, "checkpoint")
+    if wrote:
+        said = f"stopped by {name} at {at}; checkpoint in {where}"
+    else:
+        said = f"stopped by {name} without a new checkpoint; the latest, at {at}, is in {where}"
+    print(f"fapl train: {said}\ncontinue with: {_resume_command(cfg.out)}", file=sys.stderr)
+    return 128 + signum
 
 
 def _handle(args: argparse.Namespace) -> int:
@@ -236,9 +322,14 @@ def _handle(args: argparse.Namespace) -> int:
         )
     if resume and not has_checkpoint(cfg.out):
         return _error(f"--resume: no checkpoint in {cfg.out!r}")
-    from trainer.train import train
+    from trainer.train import TrainingInterrupted, train
 
-    result = train(cfg, resume=resume)
+    try:
+        result = train(cfg, resume=resume)
+    except TrainingInterrupted as exc:
+        return _stopped(cfg, exc.signum, exc.checkpoint is not None)
+    except KeyboardInterrupt:  # before train() took over the signals
+        return _stopped(cfg, signal.SIGINT, False)
     ev = result.final_eval
     line = f"trained {result.episodes} episodes, {result.global_step} steps, {result.num_updates} updates -> {result.out}"
     if ev is not None:

@@ -23,7 +23,7 @@ from typing import Any
 from trainer.expert import ExpertConfig
 from trainer.sac import SACConfig
 
-__all__ = ["REWARDS", "ALGOS", "PRESETS", "TrainConfig"]
+__all__ = ["REWARDS", "ALGOS", "PRESETS", "RESUMABLE_FIELDS", "TrainConfig"]
 
 #: ``--reward`` choices: the env's Eq. 1, or the k-NN state entropy alone (Algorithm 1).
 REWARDS = ("handcrafted", "entropy")
@@ -31,6 +31,23 @@ REWARDS = ("handcrafted", "entropy")
 ALGOS = ("sac",)
 #: Scenario presets of envsim.
 PRESETS = ("fapl", "crowdnav")
+#: Fields that may differ between a checkpoint and the run resuming it: the length of the
+#: run, and what only decides when checkpoints are written and what is displayed (neither
+#: changes the trajectory or the metrics).
+RESUMABLE_FIELDS = frozenset(
+    {
+        "episodes",
+        "out",
+        "checkpoint_every",
+        "checkpoint_minutes",
+        "progress",
+        "progress_every",
+        "tensorboard",
+    }
+)
+#: Values that reproduce an older trainer's behaviour for fields its config.json lacks
+#: (see :meth:`TrainConfig.from_saved`); fields not listed take their defaults.
+_OLD_BEHAVIOUR = {"first_eval_at": 0}
 
 
 @dataclass(frozen=True)
@@ -99,6 +116,10 @@ class TrainConfig:
     eval_every: int = 500
     """Evaluate the deterministic policy every this many training episodes (0: never;
     a final evaluation runs at the end whenever this is > 0)."""
+    first_eval_at: int = 100
+    """Also evaluate once this many episodes have finished (0: no early evaluation), so a
+    success figure comes within minutes; then every ``eval_every``. Counted in episodes,
+    never in wall-clock time, so evaluations (and a resumed run) are reproducible."""
     eval_episodes: int = 100
     """Test cases per evaluation (the paper tests on 500 unseen cases)."""
     eval_first_case: int = 0
@@ -109,13 +130,21 @@ class TrainConfig:
     out: str = "runs/train"
     """Run directory: config.json, metrics.csv, tb/, checkpoint/, best_agent.pt, summary.json."""
     checkpoint_every: int = 1_000
-    """Write a resumable checkpoint every this many episodes (0: only at the end)."""
+    """Write a resumable checkpoint every this many episodes (0: not by episodes)."""
+    checkpoint_minutes: float = 5.0
+    """Also write one whenever this many minutes have passed since the last (0: not by
+    time). A checkpoint is also written at the end and on Ctrl-C / SIGTERM."""
     log_every: int = 1_000
     """Log losses/... (the latest update's values) every this many updates."""
     tensorboard: bool = True
     """Also write TensorBoard event files under out/tb."""
     progress: bool = True
-    """Show a progress bar (episodes/s, rolling success rate) on stderr."""
+    """Show progress on stderr: a tqdm bar (episodes/s, rolling success rate) on a terminal;
+    otherwise (a log file, a job runner) a summary line every ``progress_every`` seconds.
+    Either way a line announces each phase (demonstrations, warm-up, training, each
+    evaluation and its result, checkpoints)."""
+    progress_every: float = 30.0
+    """Seconds between summary lines when stderr is not a terminal (0: at every episode)."""
     torch_threads: int = 1
     """torch intra-op threads. Fixed, because results are only bit-identical for the same
     thread count; 1 is fastest for these small networks on a shared 2-core CPU."""
@@ -202,11 +231,21 @@ class TrainConfig:
                 f"({self.buffer_capacity})"
             )
         integer("eval_every", 0)
+        integer("first_eval_at", 0)
         integer("eval_episodes", 1)
         integer("eval_first_case", 0)
         if not isinstance(self.out, str) or not self.out:
             raise fail("out", "a non-empty path")
         integer("checkpoint_every", 0)
+        for name in ("checkpoint_minutes", "progress_every"):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not math.isfinite(v)
+                or v < 0
+            ):
+                raise fail(name, "a finite number >= 0")
         integer("log_every", 1)
         for name in ("tensorboard", "progress"):
             if not isinstance(getattr(self, name), bool):
@@ -236,6 +275,13 @@ class TrainConfig:
         d = asdict(self)
         d["sac"]["hidden_sizes"] = list(self.sac.hidden_sizes)
         return d
+
+    @classmethod
+    def from_saved(cls, values: Mapping[str, Any]) -> TrainConfig:
+        """A run directory's saved config (``config.json``, a checkpoint's): like
+        :meth:`from_dict`, but a field an older trainer did not have takes the value that
+        keeps that run's behaviour (no early evaluation) rather than today's default."""
+        return cls.from_dict({**_OLD_BEHAVIOUR, **values})
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> TrainConfig:

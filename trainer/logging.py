@@ -1,4 +1,4 @@
-"""Metric logging for training runs: namespaced keys, a CSV file, TensorBoard, a progress bar.
+"""Metric logging for training runs: namespaced keys, a CSV file, TensorBoard, progress.
 
 Every metric has a namespaced key ``<namespace>/<name>``; the namespaces are
 
@@ -29,9 +29,11 @@ import csv
 import math
 import os
 import re
-from collections.abc import Mapping
+import sys
+import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 __all__ = ["NAMESPACES", "WALL_CLOCK_KEYS", "MetricLogger", "ProgressBar", "read_metrics"]
 
@@ -152,36 +154,145 @@ def read_metrics(path: str | os.PathLike[str]) -> list[tuple[int, str, float]]:
         return [(int(s), k, float(v)) for s, k, v in reader]
 
 
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
 class ProgressBar:
-    """A tqdm bar over episodes showing episodes/s (tqdm's rate, unit "ep") and success rates.
+    """Progress over episodes on ``file`` (stderr): a tqdm bar, or summary lines.
+
+    On a terminal (``mode="bar"``; the default when ``file`` is a tty) a tqdm bar shows
+    episodes/s and the success rates. Otherwise (``mode="lines"``: a log file, a job runner,
+    a pipe) no carriage returns are written: one summary line every ``interval`` seconds
+    (0: at every update), and a last one at :meth:`close`::
+
+        episodes 120/2000  success 0.41 (last 100)  eval 0.35  eps/s 1.3  elapsed 0:01:32  eta 0:24:10
 
     ``update(n, success=..., eval_success=...)`` advances by ``n`` finished episodes;
-    ``success`` is the rolling training success rate, ``eval_success`` the latest
-    evaluation's. Disabled (a no-op) when ``enabled`` is False.
+    ``success`` is the rolling training success rate (over ``window`` episodes),
+    ``eval_success`` the latest evaluation's. :meth:`announce` prints a line (a phase
+    starting, an evaluation's result) without breaking the bar. Disabled (a no-op) when
+    ``enabled`` is False. ``clock`` is the time source (seconds), for tests.
     """
 
-    def __init__(self, total: int, initial: int = 0, *, enabled: bool = True) -> None:
-        self._bar = None
-        if enabled:
+    def __init__(
+        self,
+        total: int,
+        initial: int = 0,
+        *,
+        enabled: bool = True,
+        mode: str | None = None,
+        interval: float = 30.0,
+        window: int = 100,
+        file: TextIO | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.enabled = enabled
+        self._file = file if file is not None else sys.stderr
+        if mode is None:
+            isatty = getattr(self._file, "isatty", None)
+            mode = "bar" if isatty is not None and isatty() else "lines"
+        if mode not in ("bar", "lines"):
+            raise ValueError(f"ProgressBar mode must be 'bar' or 'lines', got {mode!r}")
+        self.mode = mode
+        self.total = int(total)
+        self.interval = float(interval)
+        self.window = int(window)
+        self._clock = clock
+        self._success: float | None = None
+        self._eval: float | None = None
+        self._bar: Any = None
+        self._postfix: dict[str, str] = {}
+        self.initial = self.n = self._printed_n = int(initial)
+        self._start = self._last_line = clock()
+
+    def start(self, initial: int | None = None) -> None:
+        """(Re)start counting from ``initial`` finished episodes: the clock of the rate and
+        the ETA restarts here (else it runs from construction), and on a terminal the bar
+        appears (else at the first :meth:`update`), below the lines announced so far."""
+        if initial is not None:
+            self.initial = self.n = self._printed_n = int(initial)
+        self._start = self._last_line = self._clock()
+        self._open_bar()
+
+    def _open_bar(self) -> None:
+        if self.enabled and self.mode == "bar" and self._bar is None:
             from tqdm import tqdm
 
             self._bar = tqdm(
-                total=total, initial=initial, unit="ep", dynamic_ncols=True, smoothing=0.1
+                total=self.total,
+                initial=self.initial,
+                unit="ep",
+                dynamic_ncols=True,
+                smoothing=0.1,
+                file=self._file,
             )
-        self._postfix: dict[str, str] = {}
 
     def update(
         self, n: int, *, success: float | None = None, eval_success: float | None = None
     ) -> None:
-        if self._bar is None:
-            return
+        self._open_bar()
+        self.n += int(n)
         if success is not None:
-            self._postfix["success"] = f"{success:.2f}"
+            self._success = success
         if eval_success is not None:
-            self._postfix["eval_success"] = f"{eval_success:.2f}"
-        self._bar.set_postfix(self._postfix, refresh=False)
-        self._bar.update(n)
+            self._eval = eval_success
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            if success is not None:
+                self._postfix["success"] = f"{success:.2f}"
+            if eval_success is not None:
+                self._postfix["eval_success"] = f"{eval_success:.2f}"
+            self._bar.set_postfix(self._postfix, refresh=False)
+            self._bar.update(n)
+            return
+        now = self._clock()
+        if now - self._last_line >= self.interval:
+            self._line(now)
+
+    def summary(self, now: float | None = None) -> str:
+        """The summary line for the progress so far."""
+        now = self._clock() if now is None else now
+        elapsed = max(now - self._start, 0.0)
+        done = self.n - self.initial
+        parts = [f"episodes {self.n}/{self.total}"]
+        if self._success is not None:
+            parts.append(f"success {self._success:.2f} (last {self.window})")
+        if self._eval is not None:
+            parts.append(f"eval {self._eval:.2f}")
+        rate = done / elapsed if elapsed > 0 and done > 0 else None
+        if rate is None:
+            parts.append("eps/s -")
+        else:
+            parts.append(f"eps/s {rate:.2f}" if rate < 10 else f"eps/s {rate:.0f}")
+        parts.append(f"elapsed {_clock(elapsed)}")
+        if rate is not None:
+            parts.append(f"eta {_clock(max(self.total - self.n, 0) / rate)}")
+        return "  ".join(parts)
+
+    def _line(self, now: float) -> None:
+        self._write(self.summary(now))
+        self._last_line = now
+        self._printed_n = self.n
+
+    def _write(self, text: str) -> None:
+        print(text, file=self._file, flush=True)
+
+    def announce(self, message: str) -> None:
+        """Print ``message`` on a line of its own (above the bar on a terminal)."""
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.write(message, file=self._file)
+        else:
+            self._write(message)
 
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+            self._bar = None
+        elif self.enabled and self.mode == "lines" and self.n != self._printed_n:
+            self._line(self._clock())
+            self.enabled = False

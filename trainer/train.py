@@ -12,8 +12,9 @@
    ``random_steps`` transitions, then the SAC policy's sample), step all worlds, store
    each live world's transition in its episode's buffer (:func:`trainer.hybrid.destination`),
    log finished episodes, run ``updates_per_step`` SAC updates per transition once
-   ``learning_starts`` transitions were collected, evaluate every ``eval_every`` episodes
-   and checkpoint every ``checkpoint_every`` episodes;
+   ``learning_starts`` transitions were collected, evaluate once ``first_eval_at`` episodes
+   finished and every ``eval_every`` episodes, checkpoint every ``checkpoint_every``
+   episodes and every ``checkpoint_minutes`` minutes;
 5. write the final checkpoint, then the final evaluation and ``summary.json``.
 
 Vector-env bookkeeping: the env autoresets in gymnasium's NEXT_STEP mode, so the step
@@ -28,8 +29,21 @@ periodic) checkpoint holds every piece of state the rest of the run depends on
 the same metrics.csv as an uninterrupted run with the same config -- bit for bit, only the
 wall-clock keys (:data:`trainer.logging.WALL_CLOCK_KEYS`) differ. The end-of-run
 evaluation is written after the final checkpoint, so a resumed run drops it from the CSV
-and continues as if it had never happened. Only ``episodes`` (and the display options) may
-change when resuming.
+and continues as if it had never happened. Only :data:`trainer.config.RESUMABLE_FIELDS`
+(``episodes``, the checkpoint schedule and the display options) may change when resuming.
+
+Every checkpoint is taken at the same point of the loop -- the end of a vector step, after
+its updates, evaluation and logging -- and writing one changes no state, so a checkpoint
+may come at any step: resuming from a time-based (wall-clock dependent) one gives the same
+run as from any other. Evaluations, on the contrary, are scheduled in episodes only.
+
+Stopping: while :func:`train` runs in the main thread, SIGINT (Ctrl-C) and SIGTERM only set
+a flag; at the end of the current vector step (or before the first, when the signal came
+while demonstrations were generated) the loop writes a checkpoint and raises
+:class:`TrainingInterrupted` (a ``KeyboardInterrupt``); ``fapl train`` turns that into exit
+code 130 / 143 and prints the ``--resume`` command. A second signal stops at once, without
+a checkpoint (the latest periodic one stays). A signal that the parent process set to be
+ignored stays ignored.
 """
 
 from __future__ import annotations
@@ -38,8 +52,13 @@ import copy
 import json
 import logging
 import math
+import os
+import signal
+import threading
 import time
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,7 +68,7 @@ import torch
 
 from trainer.buffers import ReplayBuffer
 from trainer.checkpoint import Checkpoint, has_checkpoint, load_checkpoint, save_checkpoint
-from trainer.config import TrainConfig
+from trainer.config import RESUMABLE_FIELDS, TrainConfig
 from trainer.hybrid import demonstrations_for, destination, make_reward, store_demonstrations
 from trainer.logging import MetricLogger, ProgressBar
 from trainer.obs import ObsSpec
@@ -63,12 +82,13 @@ __all__ = [
     "SACEvalPolicy",
     "RESUMABLE_FIELDS",
     "BEST_AGENT",
+    "TrainingInterrupted",
 ]
 
 log = logging.getLogger(__name__)
 
-#: TrainConfig fields that may differ between a checkpoint and the run resuming it.
-RESUMABLE_FIELDS = frozenset({"episodes", "progress", "tensorboard", "out"})
+#: The clock of time-based checkpoints (seconds; tests replace it).
+_clock = time.monotonic
 #: Episodes in the rolling training success rate.
 SUCCESS_WINDOW = 100
 #: File (in the run directory) with the agent of the best evaluation so far.
@@ -91,6 +111,64 @@ class TrainResult:
         """The agent of the best evaluation (``best_agent.pt``); the final one if none."""
         path = self.out / BEST_AGENT
         return load_agent(path) if path.is_file() else self.agent
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """:func:`train` stopped on signal ``signum``; ``checkpoint`` is the checkpoint it wrote
+    at the end of the step (None: a second signal stopped it at once, without one)."""
+
+    def __init__(self, signum: int, checkpoint: Path | None) -> None:
+        name = signal.Signals(signum).name
+        where = f"checkpoint in {checkpoint}" if checkpoint else "no new checkpoint"
+        super().__init__(f"{name}: training stopped, {where}")
+        self.signum = signum
+        self.checkpoint = checkpoint
+
+
+class _StopRequest:
+    """The signal handler: the first signal sets ``signum``, a second one raises at once."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        name = signal.Signals(signum).name
+        if self.signum is not None:
+            raise TrainingInterrupted(signum, None)
+        self.signum = signum
+        # os.write: print() could re-enter a stream the interrupted code is writing to.
+        os.write(
+            2,
+            f"\nfapl train: {name}: writing a checkpoint at the end of this step, then "
+            f"stopping ({name} again stops at once, without one)\n".encode(),
+        )
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[_StopRequest]:
+    """Route SIGINT and SIGTERM to a :class:`_StopRequest` while the block runs (main thread
+    only; signals set to be ignored stay ignored); the previous handlers come back after."""
+    stop = _StopRequest()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            if signal.getsignal(sig) is not signal.SIG_IGN:
+                previous[sig] = signal.signal(sig, stop)
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+
+
+def _eval_due(cfg: TrainConfig, before: int, after: int) -> bool:
+    """Whether the episodes finished in a step, ``before`` -> ``after``, reach an evaluation:
+    ``first_eval_at`` or a multiple of ``eval_every`` (episodes only: reproducible)."""
+    if not cfg.eval_every:
+        return False
+    if after // cfg.eval_every > before // cfg.eval_every:
+        return True
+    return cfg.first_eval_at > 0 and before < cfg.first_eval_at <= after
 
 
 @dataclass
@@ -205,6 +283,13 @@ def _max_episode_steps(env_config: Any) -> int:
     return int(math.ceil(env_config.effective_time_limit / env_config.time_step)) + 1
 
 
+def _eval_line(metrics: dict[str, Any]) -> str:
+    return (
+        f"success {metrics['success_rate']:.2f}  collision {metrics['collision_rate']:.2f}  "
+        f"timeout {metrics['timeout_rate']:.2f}  discomfort {metrics['discomfort_frequency']:.4f}"
+    )
+
+
 def _check_resume(saved: TrainConfig, cfg: TrainConfig) -> None:
     for name in saved.__dataclass_fields__:
         if name not in RESUMABLE_FIELDS and getattr(saved, name) != getattr(cfg, name):
@@ -215,7 +300,15 @@ def _check_resume(saved: TrainConfig, cfg: TrainConfig) -> None:
 
 
 def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
-    """Train SAC as ``cfg`` says (module docstring); ``resume`` continues ``cfg.out``'s run."""
+    """Train SAC as ``cfg`` says (module docstring); ``resume`` continues ``cfg.out``'s run.
+
+    Raises :class:`TrainingInterrupted` after SIGINT / SIGTERM (module docstring).
+    """
+    with _stop_on_signals() as stop:
+        return _train(cfg, resume, stop)
+
+
+def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
     from envsim.vector import CrowdVectorEnv
 
     _setup_torch(cfg.torch_threads)
@@ -224,24 +317,33 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
     spec = ObsSpec(cfg.humans)
     agent = SAC(spec, 2, cfg.sac, seed=seeds["agent"])
     reward = make_reward(cfg, spec)
+    bar = ProgressBar(
+        cfg.episodes, enabled=cfg.progress, interval=cfg.progress_every, window=SUCCESS_WINDOW
+    )
+    last_eval: dict[str, Any] | None = None
 
     if resume:
         if not has_checkpoint(out):
             raise ValueError(f"--resume: no checkpoint in {str(out)!r}")
         ckpt = load_checkpoint(out)
-        _check_resume(TrainConfig.from_dict(ckpt.config), cfg)
+        _check_resume(TrainConfig.from_saved(ckpt.config), cfg)
         envs: CrowdVectorEnv = ckpt.state["env"]
         obs = ckpt.state["obs"]
         loop: LoopState = ckpt.state["loop"]
         agent.load_state_dict(ckpt.agent)
         reward.load_state_dict(ckpt.state["reward"])
         best = ckpt.state["best"]
+        last_eval = ckpt.state.get("last_eval")
         _write_best(out, best)  # drops a best found by the end-of-run report
         eb, b = _make_buffers(cfg, spec, envs.config)
         eb.load_state_dict(ckpt.buffers["EB"])
         b.load_state_dict(ckpt.buffers["B"])
         logger = MetricLogger(out, tensorboard=cfg.tensorboard, resume_from=ckpt.logger)
-        log.info("resumed %s at episode %d, step %d", out, loop.episodes_done, loop.global_step)
+        log.debug("resumed %s at episode %d, step %d", out, loop.episodes_done, loop.global_step)
+        bar.announce(
+            f"resumed {out} at episode {loop.episodes_done}/{cfg.episodes}, "
+            f"transition {loop.global_step}"
+        )
     else:
         out.mkdir(parents=True, exist_ok=True)
         if has_checkpoint(out):
@@ -250,8 +352,22 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
             )
         envs = CrowdVectorEnv(cfg.num_envs, cfg.preset, cfg.humans, seed=seeds["env"])
         eb, b = _make_buffers(cfg, spec, envs.config)
+        if cfg.demos_from is not None:
+            bar.announce(f"demonstrations: loading from {cfg.demos_from} ...")
+        elif cfg.demos:
+            bar.announce(
+                f"demonstrations: generating {cfg.demos} episode{'s' * (cfg.demos != 1)} with "
+                f"the scripted expert ..."
+            )
+        t_demos = time.perf_counter()
         demos = demonstrations_for(cfg, seeds["demos"])
         store_demonstrations(eb, demos, spec)
+        if demos:
+            bar.announce(
+                f"demonstrations: {len(demos)} episode{'s' * (len(demos) != 1)}, {len(eb)} "
+                f"transitions in EB "
+                f"({time.perf_counter() - t_demos:.1f} s)"
+            )
         reward.prepare([eb, b])
         logger = MetricLogger(out, tensorboard=cfg.tensorboard)
         obs, _ = envs.reset()
@@ -268,14 +384,14 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
 
     buffers = {"EB": eb, "B": b}
     v_max = envs.config.robot_v_max
-    bar = ProgressBar(cfg.episodes, loop.episodes_done, enabled=cfg.progress)
+    bar.start(loop.episodes_done)
     t0, step0, updates0, episodes0 = (
         time.perf_counter(),
         loop.global_step,
         agent.num_updates,
         loop.episodes_done,
     )
-    last_eval: dict[str, Any] | None = None
+    last_checkpoint = _clock()
 
     def consider_best(metrics: dict[str, Any]) -> None:
         # The evaluation cases double as a validation set: keep the best agent so far.
@@ -288,9 +404,17 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
             }
             _write_best(out, best)
 
-    def checkpoint() -> None:
-        state = {"env": envs, "obs": obs, "loop": loop, "reward": reward.state_dict(), "best": best}
-        save_checkpoint(
+    def checkpoint(quiet: bool = False) -> Path:
+        nonlocal last_checkpoint
+        state = {
+            "env": envs,
+            "obs": obs,
+            "loop": loop,
+            "reward": reward.state_dict(),
+            "best": best,
+            "last_eval": last_eval,
+        }
+        path = save_checkpoint(
             out,
             Checkpoint(
                 config=cfg.to_dict(),
@@ -305,9 +429,56 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
                 },
             ),
         )
+        last_checkpoint = _clock()
+        if not quiet:
+            bar.announce(f"checkpoint: episode {loop.episodes_done} -> {path}")
+        return path
 
+    def evaluation() -> None:
+        nonlocal last_eval
+        bar.announce(
+            f"evaluation at episode {loop.episodes_done}: {cfg.eval_episodes} test cases "
+            f"from case {cfg.eval_first_case} ..."
+        )
+        t_eval = time.perf_counter()
+        last_eval = evaluate_agent(agent, cfg)
+        logger.log_dict(_eval_charts(last_eval), loop.global_step)
+        previous = None if best is None else best["eval"]["success_rate"]
+        consider_best(last_eval)
+        note = (
+            ""
+            if best is None or best["eval"] is not last_eval
+            else f", best so far -> {BEST_AGENT}"
+        )
+        if previous is not None and note:
+            note += f" (was {previous:.2f})"
+        bar.announce(
+            f"evaluation at episode {loop.episodes_done}: {_eval_line(last_eval)} "
+            f"({time.perf_counter() - t_eval:.1f} s{note})"
+        )
+
+    def stop_here() -> None:
+        assert stop.signum is not None
+        path = checkpoint(quiet=True)
+        raise TrainingInterrupted(stop.signum, path)
+
+    announced_training = False
     try:
+        if stop.signum is not None:  # a signal while the demonstrations were generated
+            stop_here()
+        if loop.global_step < cfg.initial_random_steps:
+            bar.announce(
+                f"warm-up: uniformly random actions for the first {cfg.initial_random_steps} "
+                f"transitions{f' (now {loop.global_step})' if loop.global_step else ''}; "
+                f"SAC updates from transition {cfg.learning_starts}"
+            )
         while loop.episodes_done < cfg.episodes:
+            if not announced_training and loop.global_step >= cfg.initial_random_steps:
+                announced_training = True
+                bar.announce(
+                    f"training: SAC policy from transition {loop.global_step} (episode "
+                    f"{loop.episodes_done}/{cfg.episodes}, {cfg.num_envs} worlds)"
+                )
             # --- act: random at first, then the policy's sample
             if loop.global_step < cfg.initial_random_steps:
                 actions = loop.rng.uniform(-v_max, v_max, (cfg.num_envs, 2)).astype(np.float32)
@@ -391,17 +562,13 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
                         metrics["charts/buffer_b"] = len(b)
                         logger.log_dict(metrics, loop.global_step)
 
-            # --- periodic evaluation and checkpoint (on crossing a multiple)
+            # --- evaluation (episode-scheduled) and periodic checkpoints, at the end of the
+            # step: the one point where a checkpoint is taken (module docstring)
             if finished:
                 before = loop.episodes_done - finished
-                if (
-                    cfg.eval_every
-                    and loop.episodes_done // cfg.eval_every > before // cfg.eval_every
-                ):
-                    last_eval = evaluate_agent(agent, cfg)
+                if _eval_due(cfg, before, loop.episodes_done):
+                    evaluation()
                     loop.last_eval_episodes = loop.episodes_done
-                    logger.log_dict(_eval_charts(last_eval), loop.global_step)
-                    consider_best(last_eval)
                 if (
                     cfg.checkpoint_every
                     and loop.episodes_done // cfg.checkpoint_every > before // cfg.checkpoint_every
@@ -413,13 +580,21 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> TrainResult:
                     success=float(np.mean(loop.recent_success)),
                     eval_success=None if last_eval is None else last_eval["success_rate"],
                 )
+            if stop.signum is not None:
+                stop_here()
+            if (
+                cfg.checkpoint_minutes
+                and _clock() - last_checkpoint >= 60 * cfg.checkpoint_minutes
+                and loop.episodes_done < cfg.episodes
+            ):
+                checkpoint()
 
-        checkpoint()
+        final = checkpoint()
+        if stop.signum is not None:  # came during the last step's checkpoint: stop here too
+            raise TrainingInterrupted(stop.signum, final)
         # End-of-run report, after the checkpoint: a resumed run truncates it (module doc).
         if cfg.eval_every and loop.last_eval_episodes != loop.episodes_done:
-            last_eval = evaluate_agent(agent, cfg)
-            logger.log_dict(_eval_charts(last_eval), loop.global_step)
-            consider_best(last_eval)
+            evaluation()
         best_eval = None if best is None else best["eval"]
         summary = {
             "episodes": loop.episodes_done,

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ from trainer.checkpoint import Checkpoint, has_checkpoint, load_checkpoint, save
 from trainer.config import TrainConfig
 from trainer.logging import WALL_CLOCK_KEYS, MetricLogger, read_metrics
 from trainer.sac import SACConfig
-from trainer.train import train
+from trainer.train import TrainingInterrupted, _eval_due, train
 
 TINY_SAC = SACConfig(
     hidden_sizes=(32, 32),
@@ -36,8 +38,10 @@ def tiny(tmp_path, name, **kw) -> TrainConfig:
         buffer_capacity=4000,
         updates_per_step=0.25,
         eval_every=3,
+        first_eval_at=2,
         eval_episodes=3,
         checkpoint_every=0,
+        checkpoint_minutes=0,
         log_every=10,
         progress=False,
         tensorboard=False,
@@ -124,6 +128,131 @@ def test_resume_after_a_crash_from_a_periodic_checkpoint(tmp_path, monkeypatch):
     assert reproducible_rows(tmp_path / "whole") == reproducible_rows(tmp_path / "crash")
 
 
+@pytest.mark.parametrize("reward", ["handcrafted", "entropy"])
+def test_resume_after_the_buffers_wrapped(tmp_path, reward):
+    """EB (and B) smaller than the run: resumed rows must sit where they were stored."""
+    extra = {"exploration_episodes": 10, "temporary_episodes": 2} if reward == "entropy" else {}
+    kw = dict(reward=reward, buffer_capacity=200, **extra)
+    whole = train(tiny(tmp_path, "whole", **kw))
+    train(tiny(tmp_path, "split", episodes=3, **kw))
+    saved = load_checkpoint(tmp_path / "split").buffers
+    wrapped = ["EB", "B"] if reward == "entropy" else ["EB"]
+    for name in wrapped:  # full, and its oldest row is not row 0
+        assert saved[name]["full"] and saved[name]["pos"] != 0, name
+    rest = train(tiny(tmp_path, "split", **kw), resume=True)
+    assert_same_state(whole.agent, rest.agent)
+    same_buffers(tmp_path / "whole", tmp_path / "split")
+    assert reproducible_rows(tmp_path / "whole") == reproducible_rows(tmp_path / "split")
+
+
+def test_time_based_checkpoints_resume_to_the_same_run(tmp_path, monkeypatch):
+    """A checkpoint whenever the clock says (here a fake clock: 2 s per reading, one a
+    minute, so at steps no episode count picks); a crash resumes from the latest one to
+    the uninterrupted run, which took none."""
+    import trainer.train
+
+    whole = train(tiny(tmp_path, "whole", episodes=7))
+    now = [0.0]
+
+    def clock():
+        now[0] += 2.0
+        return now[0]
+
+    monkeypatch.setattr(trainer.train, "_clock", clock)
+    kw = dict(episodes=7, checkpoint_every=0, checkpoint_minutes=1.0)
+    real = MetricLogger.log_dict
+    written = []
+    real_save = trainer.train.save_checkpoint
+
+    def save(run, ckpt):
+        written.append(ckpt.counters["global_step"])
+        return real_save(run, ckpt)
+
+    monkeypatch.setattr(trainer.train, "save_checkpoint", save)
+
+    def crash_at_episode_5(self, metrics, step):
+        real(self, metrics, step)
+        if metrics.get("charts/episodes") == 5:
+            raise RuntimeError("simulated crash")
+
+    monkeypatch.setattr(MetricLogger, "log_dict", crash_at_episode_5)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(tiny(tmp_path, "crash", **kw))
+    monkeypatch.setattr(MetricLogger, "log_dict", real)
+    saved = json.loads((tmp_path / "crash/checkpoint/meta.json").read_text())["counters"]
+    assert len(written) >= 3 and saved["global_step"] == written[-1]
+    assert saved["episodes"] < 5
+    # checkpoint_minutes is not part of the trajectory: it may change on resume
+    rest = train(tiny(tmp_path, "crash", **dict(kw, checkpoint_minutes=0)), resume=True)
+    assert_same_state(whole.agent, rest.agent)
+    assert reproducible_rows(tmp_path / "whole") == reproducible_rows(tmp_path / "crash")
+    assert json.dumps(whole.final_eval) == json.dumps(rest.final_eval)
+
+
+def test_sigterm_checkpoints_at_the_end_of_the_step_and_resumes(tmp_path, monkeypatch):
+    whole = train(tiny(tmp_path, "whole", episodes=7))
+    real = MetricLogger.log_dict
+    sent = []
+
+    def sigterm_at_episode_4(self, metrics, step):
+        real(self, metrics, step)
+        if metrics.get("charts/episodes") == 4:
+            sent.append(step)
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler only sets a flag
+
+    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(MetricLogger, "log_dict", sigterm_at_episode_4)
+    with pytest.raises(TrainingInterrupted) as stopped:
+        train(tiny(tmp_path, "stopped", episodes=7))
+    monkeypatch.setattr(MetricLogger, "log_dict", real)
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
+    assert stopped.value.signum == signal.SIGTERM
+    assert stopped.value.checkpoint == tmp_path / "stopped" / "checkpoint"
+    saved = json.loads((tmp_path / "stopped/checkpoint/meta.json").read_text())["counters"]
+    # written at the end of the step in which the signal came, not at once, not later
+    assert saved["episodes"] >= 4 and saved["global_step"] == sent[0]
+    assert not (tmp_path / "stopped" / "summary.json").exists()
+    rest = train(tiny(tmp_path, "stopped", episodes=7), resume=True)
+    assert_same_state(whole.agent, rest.agent)
+    same_buffers(tmp_path / "whole", tmp_path / "stopped")
+    assert reproducible_rows(tmp_path / "whole") == reproducible_rows(tmp_path / "stopped")
+    assert json.dumps(whole.best_eval) == json.dumps(rest.best_eval)
+
+
+def test_a_second_signal_stops_at_once_without_a_checkpoint(tmp_path, monkeypatch):
+    real = MetricLogger.log_dict
+
+    def two_sigterms(self, metrics, step):
+        real(self, metrics, step)
+        if metrics.get("charts/episodes") == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)  # raises here, inside the step
+
+    monkeypatch.setattr(MetricLogger, "log_dict", two_sigterms)
+    with pytest.raises(TrainingInterrupted) as stopped:
+        train(tiny(tmp_path, "run"))
+    assert stopped.value.signum == signal.SIGTERM and stopped.value.checkpoint is None
+    assert not has_checkpoint(tmp_path / "run")
+
+
+@pytest.mark.parametrize(
+    "first, every, before, after, due",
+    [
+        (100, 500, 98, 99, False),
+        (100, 500, 99, 100, True),
+        (100, 500, 97, 102, True),  # one step finished several episodes
+        (100, 500, 100, 101, False),
+        (100, 500, 499, 500, True),
+        (0, 500, 99, 100, False),
+        (100, 0, 99, 100, False),  # eval_every 0: never
+        (700, 500, 699, 700, True),
+    ],
+)
+def test_evaluations_are_scheduled_in_episodes(tmp_path, first, every, before, after, due):
+    cfg = tiny(tmp_path, "x", first_eval_at=first, eval_every=every)
+    assert _eval_due(cfg, before, after) is due
+
+
 def test_resume_refuses_a_changed_config(tmp_path):
     train(tiny(tmp_path, "run", episodes=2, eval_every=0))
     with pytest.raises(ValueError, match="TrainConfig.seed cannot change"):
@@ -189,8 +318,68 @@ def test_tensorboard_events_and_progress_bar(tmp_path, capsys):
     assert set(acc.Tags()["scalars"]) == {"charts/episodic_return", "losses/qf_loss"}
     (event,) = acc.Scalars("losses/qf_loss")
     assert (event.step, event.value) == (7, 0.25)
-    bar = ProgressBar(10, enabled=True)
+    bar = ProgressBar(10, enabled=True, mode="bar")  # as on a terminal
     bar.update(3, success=0.5, eval_success=0.25)
     bar.close()
     err = capsys.readouterr().err
     assert "3/10" in err and "success=0.50" in err and "eval_success=0.25" in err
+
+
+def test_progress_without_a_terminal_prints_summary_lines(capsys):
+    from trainer.logging import ProgressBar
+
+    now = [1000.0]
+    bar = ProgressBar(2000, 20, enabled=True, interval=30, clock=lambda: now[0])
+    assert bar.mode == "lines"  # capsys' stderr is no tty
+    bar.announce("training: from transition 0")
+    now[0] += 10
+    bar.update(40, success=0.5)  # 10 s: no line yet
+    now[0] += 82
+    bar.update(60, success=0.41, eval_success=0.35)  # 92 s: a line
+    now[0] += 5
+    bar.update(1)  # 5 s after the last line: none
+    bar.close()  # a last line with what came since
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    assert err.splitlines() == [
+        "training: from transition 0",
+        # 100 episodes in 92 s: 1880 to go take 1730 s
+        "episodes 120/2000  success 0.41 (last 100)  eval 0.35  eps/s 1.09  elapsed 0:01:32  "
+        "eta 0:28:50",
+        "episodes 121/2000  success 0.41 (last 100)  eval 0.35  eps/s 1.04  elapsed 0:01:37  "
+        "eta 0:30:05",
+    ]
+    quiet = ProgressBar(10, enabled=False)
+    quiet.announce("nothing")
+    quiet.update(3)
+    quiet.close()
+    assert capsys.readouterr().err == ""
+
+
+def test_a_run_without_a_terminal_announces_its_phases(tmp_path, capsys):
+    out = tmp_path / "run"
+    cfg = tiny(tmp_path, "run", progress=True, progress_every=0, eval_every=100, first_eval_at=2)
+    train(cfg)
+    err = capsys.readouterr().err
+    assert "\r" not in err  # no tqdm bar
+    lines = err.splitlines()
+
+    def first(prefix):
+        return next(i for i, line in enumerate(lines) if line.startswith(prefix))
+
+    assert lines[first("demonstrations: generating 2 episodes")].endswith("...")
+    assert "transitions in EB" in lines[first("demonstrations: 2 episodes")]
+    assert first("demonstrations: 2 episodes") < first("warm-up:") < first("training:")
+    assert "the first 40 transitions" in lines[first("warm-up:")]
+    summaries = [line for line in lines if line.startswith("episodes ")]
+    assert summaries and summaries[-1].startswith("episodes 6/6  success ")
+    assert all("eps/s" in line and "elapsed" in line for line in summaries)
+    # evaluations: the early one (episode 2, not at 100) and the end-of-run one
+    results = [line for line in lines if line.startswith("evaluation at") and "success" in line]
+    evals = [(s, v) for s, k, v in read_metrics(out) if k == "charts/eval_success_rate"]
+    assert len(results) == len(evals) == 2
+    assert sum(line.endswith("test cases from case 0 ...") for line in lines) == 2
+    early = int(results[0].split()[3].rstrip(":"))
+    assert 2 <= early < 6
+    assert first("training:") < lines.index(results[0])
+    assert any(line.startswith("checkpoint: episode 6 -> ") for line in lines)

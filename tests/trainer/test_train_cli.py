@@ -4,14 +4,21 @@ and its resume through the command line."""
 from __future__ import annotations
 
 import json
+import queue
+import shlex
+import signal
 import subprocess
 import sys
+import threading
+import time
+from pathlib import Path
 
 import pytest
+import torch
 
 from fapl.cli import main
 from trainer.config import TrainConfig
-from trainer.logging import read_metrics
+from trainer.logging import WALL_CLOCK_KEYS, read_metrics
 
 TINY = [
     "--humans", "2", "--num-envs", "2", "--demos", "1", "--learning-starts", "32",
@@ -83,11 +90,27 @@ def test_tiny_run_and_resume_through_the_cli(tmp_path, capsys):
     assert "already holds a run" in capsys.readouterr().err
     assert main(["train", "--resume", str(out), "--seed", "4"]) == 2
     assert "TrainConfig.seed cannot change" in capsys.readouterr().err
-    assert main(["train", "--resume", str(out), "--episodes", "4", "--no-progress"]) == 0
+    resume = ["train", "--resume", str(out), "--episodes", "4", "--no-progress"]
+    assert main([*resume, "--checkpoint-minutes", "0.5", "--progress-every", "5"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] >= 4
     keys = {k for _, k, _ in read_metrics(out)}
     assert {"charts/episodic_return", "charts/eval_success_rate", "charts/success_rate"} <= keys
+
+
+def test_help_names_what_may_change_on_resume(capsys):
+    from trainer.cli import _option
+    from trainer.config import RESUMABLE_FIELDS
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = capsys.readouterr().out
+    section = " ".join(text.split("stopping and resuming:")[1].split("progress:")[0].split())
+    assert "exits with code 130 (SIGINT) / 143 (SIGTERM)" in section
+    assert "--resume DIR" in section
+    for name in RESUMABLE_FIELDS - {"out"}:
+        assert _option(name) in section, name
+        assert _option(name) in text.split("stopping and resuming:")[0], name  # a real option
 
 
 def test_docs_name_every_config_field_and_metric_key():
@@ -112,3 +135,98 @@ def test_docs_name_every_config_field_and_metric_key():
     ):
         documented |= {prefix + s for s in re.findall(r"`(_[a-z]+)`", suffixes)}
     assert keys <= documented, f"undocumented metric keys: {sorted(keys - documented)}"
+
+
+# A run of 16 episodes (a few seconds of training), progress on: stderr is a pipe here, so
+# it prints phase and summary lines (one per update with --progress-every 0).
+SIGNAL_RUN = [
+    "train", "--episodes", "16", "--seed", "1", "--humans", "2", "--num-envs", "2",
+    "--demos", "1", "--learning-starts", "32", "--batch-size", "16",
+    "--buffer-capacity", "3000", "--updates-per-step", "0.1", "--eval-every", "6",
+    "--first-eval-at", "4", "--eval-episodes", "2", "--hidden-sizes", "16,16",
+    "--no-tensorboard", "--log-every", "5", "--progress-every", "0",
+]  # fmt: skip
+FAPL = str(Path(sys.executable).with_name("fapl"))
+
+
+def _default_sigint() -> None:
+    # A shell's background job inherits SIGINT ignored, and fapl keeps an ignored signal
+    # ignored; this child gets Ctrl-C as from a terminal.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _tensors(state, prefix=""):
+    """Every tensor of a nested state dict, by path."""
+    if isinstance(state, torch.Tensor):
+        return {prefix: state}
+    if isinstance(state, dict):
+        out = {}
+        for k, v in state.items():
+            out.update(_tensors(v, f"{prefix}/{k}"))
+        return out
+    return {}
+
+
+def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_uninterrupted_run(tmp_path):
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    done = subprocess.run(
+        [FAPL, *SIGNAL_RUN, "--out", str(whole)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+
+    proc = subprocess.Popen(
+        [FAPL, *SIGNAL_RUN, "--out", str(split)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_default_sigint,
+    )
+    lines: queue.Queue = queue.Queue()
+    reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True)
+    reader.start()
+    seen: list[str] = []
+    deadline = time.monotonic() + 120
+    try:
+        # training has begun: the phase line, then a first summary line of finished episodes
+        while not (
+            any(x.startswith("training:") for x in seen) and seen[-1].startswith("episodes ")
+        ):
+            assert proc.poll() is None, "".join(seen)
+            seen.append(lines.get(timeout=max(deadline - time.monotonic(), 0.1)))
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=120)
+    finally:
+        proc.kill()
+    reader.join(timeout=10)
+    while not lines.empty():
+        seen.append(lines.get())
+    err = "".join(seen)
+    assert code == 130, err
+    assert "SIGINT: writing a checkpoint at the end of this step" in err
+    saved = json.loads((split / "checkpoint" / "meta.json").read_text())["counters"]
+    assert 0 < saved["episodes"] < 16  # stopped mid-run
+    assert not (split / "summary.json").exists()
+    assert (
+        f"stopped by SIGINT at episode {saved['episodes']}/16 (transition "
+        f"{saved['global_step']}); checkpoint in {split / 'checkpoint'}\n"
+    ) in err
+    (command,) = [x for x in seen if x.startswith("continue with: ")]
+    argv = shlex.split(command.removeprefix("continue with: "))
+    assert argv == [FAPL, "train", "--resume", str(split)]
+
+    resumed = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resumed {split} at episode {saved['episodes']}/16" in resumed.stderr
+    a = _tensors(torch.load(whole / "checkpoint" / "agent.pt", weights_only=False))
+    b = _tensors(torch.load(split / "checkpoint" / "agent.pt", weights_only=False))
+    assert a.keys() == b.keys() and len(a) > 20
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+
+    def rows(run):
+        return [(s, k, repr(v)) for s, k, v in read_metrics(run) if k not in WALL_CLOCK_KEYS]
+
+    assert rows(whole) == rows(split)
+    assert json.loads((whole / "summary.json").read_text()) == json.loads(
+        (split / "summary.json").read_text()
+    )
