@@ -31,6 +31,7 @@ import os
 import re
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TextIO
@@ -169,12 +170,15 @@ class ProgressBar:
 
         episodes 120/2000  success 0.41 (last 100)  eval 0.35  eps/s 1.3  elapsed 0:01:32  eta 0:24:10
 
-    ``update(n, success=..., eval_success=...)`` advances by ``n`` finished episodes;
+    The rate (episodes/s) and the ETA are over the last :attr:`RATE_LINES` summary lines
+    (at 30 s: the last five minutes). ``update(n, success=..., eval_success=...)`` advances by ``n`` finished episodes;
     ``success`` is the rolling training success rate (over ``window`` episodes),
     ``eval_success`` the latest evaluation's. :meth:`announce` prints a line (a phase
     starting, an evaluation's result) without breaking the bar. Disabled (a no-op) when
     ``enabled`` is False. ``clock`` is the time source (seconds), for tests.
     """
+
+    RATE_LINES = 10
 
     def __init__(
         self,
@@ -206,6 +210,9 @@ class ProgressBar:
         self._postfix: dict[str, str] = {}
         self.initial = self.n = self._printed_n = int(initial)
         self._start = self._last_line = clock()
+        # (time, episodes) at the start and at the latest lines: the rate (and the ETA) is
+        # over the last RATE_LINES lines, so a fast warm-up does not flatter it for long.
+        self._marks: deque[tuple[float, int]] = deque([(self._start, self.n)], self.RATE_LINES)
 
     def start(self, initial: int | None = None) -> None:
         """(Re)start counting from ``initial`` finished episodes: the clock of the rate and
@@ -214,6 +221,7 @@ class ProgressBar:
         if initial is not None:
             self.initial = self.n = self._printed_n = int(initial)
         self._start = self._last_line = self._clock()
+        self._marks = deque([(self._start, self.n)], self.RATE_LINES)
         self._open_bar()
 
     def _open_bar(self) -> None:
@@ -256,13 +264,14 @@ class ProgressBar:
         """The summary line for the progress so far."""
         now = self._clock() if now is None else now
         elapsed = max(now - self._start, 0.0)
-        done = self.n - self.initial
+        since, n_since = self._marks[0]
+        done = self.n - n_since
         parts = [f"episodes {self.n}/{self.total}"]
         if self._success is not None:
-            parts.append(f"success {self._success:.2f} (last {self.window})")
+            parts.append(f"success {self._success:.2f} (last {min(self.n, self.window)})")
         if self._eval is not None:
             parts.append(f"eval {self._eval:.2f}")
-        rate = done / elapsed if elapsed > 0 and done > 0 else None
+        rate = done / (now - since) if now > since and done > 0 else None
         if rate is None:
             parts.append("eps/s -")
         else:
@@ -274,6 +283,7 @@ class ProgressBar:
 
     def _line(self, now: float) -> None:
         self._write(self.summary(now))
+        self._marks.append((now, self.n))
         self._last_line = now
         self._printed_n = self.n
 

@@ -349,6 +349,16 @@ def test_progress_without_a_terminal_prints_summary_lines(capsys):
         "episodes 121/2000  success 0.41 (last 100)  eval 0.35  eps/s 1.04  elapsed 0:01:37  "
         "eta 0:30:05",
     ]
+    # the rate is the recent one: over the last 10 lines (10 episodes per 30 s), not since
+    # the start
+    bar = ProgressBar(2000, 0, enabled=True, interval=30, clock=lambda: now[0])
+    bar.update(500)
+    for _ in range(bar.RATE_LINES + 2):
+        now[0] += 30
+        bar.update(10)
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        "episodes 620/2000  eps/s 0.33  elapsed 0:06:00  eta 1:09:00"
+    )
     quiet = ProgressBar(10, enabled=False)
     quiet.announce("nothing")
     quiet.update(3)
