@@ -5,14 +5,23 @@ queries refer to. Status moves::
 
     queued ──claim──▶ running ──▶ done | failed
        └──────cancel──────┴──▶ cancelled      (its open queries are cancelled too)
+
+Leases: a claim leases the job to its worker for ``lease_s`` seconds; the worker renews the
+lease with :func:`heartbeat` (which also carries its progress and tells it when an operator
+cancelled the job, so it can checkpoint and stop). A worker that dies stops renewing; once
+its lease has run out the next :func:`claim_job` takes the job over (``running`` again,
+``attempt`` + 1) and the new worker resumes from the run's checkpoint. ``attempt`` is the
+fencing token: a heartbeat or status report naming another attempt is refused (409), so a
+worker that was only slow, not dead, learns it lost the job and never writes over the new
+one's work.
 """
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
 from server.auth import audit
@@ -21,6 +30,9 @@ from server.errors import Conflict, InvalidInput, NotFound
 from server.json_fields import check_json_object
 
 FINAL = ("done", "failed", "cancelled")
+#: Seconds a claim or heartbeat leases a job for, unless the worker asks otherwise.
+DEFAULT_LEASE_S = 60.0
+LEASE_RANGE_S = (5.0, 3600.0)
 # Transitions a worker may report with update_status().
 WORKER_TRANSITIONS = {"queued": ("running",), "running": ("running", "done", "failed")}
 
@@ -69,7 +81,7 @@ def cancel_job(session: Session, run_id: int, *, actor_id: int, now: datetime) -
         raise Conflict(
             f"job {run_id} is {run.status}; only queued or running jobs can be cancelled"
         )
-    run.status, run.finished_at = "cancelled", now
+    run.status, run.finished_at, run.lease_expires_at = "cancelled", now, None
     withdrawn = session.execute(
         update(Query)
         .where(Query.run_id == run_id, Query.status == "open")
@@ -79,20 +91,39 @@ def cancel_job(session: Session, run_id: int, *, actor_id: int, now: datetime) -
     return run
 
 
-def claim_job(
-    session: Session, worker: str, *, actor_id: int, now: datetime, kind: str | None = None
-) -> Run | None:
-    """Hand the oldest queued job (of ``kind``, if given) to ``worker``; None if none.
+def _lease(lease_s: float) -> timedelta:
+    low, high = LEASE_RANGE_S
+    if not low <= lease_s <= high:
+        raise InvalidInput(f"lease_s {lease_s}: expected {low:g} to {high:g} seconds")
+    return timedelta(seconds=lease_s)
 
-    On PostgreSQL ``FOR UPDATE SKIP LOCKED`` lets several workers claim at once without
-    ever getting the same job.
+
+def claim_job(
+    session: Session,
+    worker: str,
+    *,
+    actor_id: int,
+    now: datetime,
+    kind: str | None = None,
+    lease_s: float = DEFAULT_LEASE_S,
+) -> Run | None:
+    """Lease the oldest claimable job (of ``kind``, if given) to ``worker``; None if none.
+
+    Claimable: queued, or running with a lease that ran out (its worker stopped sending
+    heartbeats) -- a takeover, audited as such, with ``attempt`` + 1. On PostgreSQL
+    ``FOR UPDATE SKIP LOCKED`` lets several workers claim at once without ever getting the
+    same job.
     """
     worker = worker.strip()
     if not worker:
         raise InvalidInput("worker name is empty: expected e.g. the host and process id")
+    lease = _lease(lease_s)
+    expired = (Run.status == "running") & (
+        Run.lease_expires_at.is_(None) | (Run.lease_expires_at < now)
+    )
     stmt = (
         select(Run)
-        .where(Run.status == "queued")
+        .where(or_(Run.status == "queued", expired))
         .order_by(Run.id)
         .limit(1)
         .with_for_update(skip_locked=True)
@@ -102,8 +133,58 @@ def claim_job(
     run = session.execute(stmt).scalar_one_or_none()
     if run is None:
         return None
-    run.status, run.worker, run.started_at = "running", worker, now
-    audit(session, actor_id, "job.claim", f"run:{run.id}", {"worker": worker}, now)
+    previous = run.worker if run.status == "running" else None
+    run.status, run.worker = "running", worker
+    run.started_at = run.started_at or now
+    run.attempt += 1
+    run.heartbeat_at, run.lease_expires_at = now, now + lease
+    details: dict[str, Any] = {"worker": worker, "attempt": run.attempt}
+    if previous is not None:
+        details["took_over_from"] = previous
+    action = "job.takeover" if previous is not None else "job.claim"
+    audit(session, actor_id, action, f"run:{run.id}", details, now)
+    return run
+
+
+def _check_lease(run: Run, worker: str, attempt: int) -> None:
+    """Refuse a worker that no longer holds the job (fencing, module docstring)."""
+    if run.attempt != attempt or run.worker != worker.strip():
+        raise Conflict(
+            f"job {run.id}: attempt {attempt} of worker {worker!r} no longer holds it "
+            f"(attempt {run.attempt} of worker {run.worker!r} does): stop without writing"
+        )
+
+
+def heartbeat(
+    session: Session,
+    run_id: int,
+    *,
+    worker: str,
+    attempt: int,
+    progress: float | None,
+    message: str | None,
+    now: datetime,
+    lease_s: float = DEFAULT_LEASE_S,
+) -> Run:
+    """Renew ``worker``'s lease on a running job and record its progress (0..1) and message.
+
+    A cancelled job answers with its status (the worker should checkpoint and stop); a
+    finished one, or one that another attempt holds, is a ``Conflict``.
+    """
+    lease = _lease(lease_s)
+    if progress is not None and not 0.0 <= progress <= 1.0:
+        raise InvalidInput(f"progress {progress}: expected a fraction from 0 to 1")
+    run = get_job(session, run_id, lock=True)
+    _check_lease(run, worker, attempt)
+    if run.status == "cancelled":
+        return run
+    if run.status != "running":
+        raise Conflict(f"job {run_id} is {run.status}: there is no lease to renew")
+    run.heartbeat_at, run.lease_expires_at = now, now + lease
+    if progress is not None:
+        run.progress = progress
+    if message is not None:
+        run.message = message
     return run
 
 
@@ -115,9 +196,17 @@ def update_status(
     message: str | None,
     actor_id: int,
     now: datetime,
+    worker: str | None = None,
+    attempt: int | None = None,
 ) -> Run:
-    """A worker reports progress: running (again, with a message) or done / failed."""
+    """A worker reports progress: running (again, with a message) or done / failed.
+
+    A worker that holds a lease names it (``worker``, ``attempt``): a report from an attempt
+    that lost the job is refused (fencing, module docstring).
+    """
     run = get_job(session, run_id, lock=True)
+    if attempt is not None:
+        _check_lease(run, worker or "", attempt)
     allowed = WORKER_TRANSITIONS.get(run.status, ())
     if status not in allowed:
         raise Conflict(
@@ -130,6 +219,8 @@ def update_status(
     if message is not None:
         run.message = message
     if status in FINAL:
-        run.finished_at = now
+        run.finished_at, run.lease_expires_at = now, None
+        if status == "done":
+            run.progress = 1.0
     audit(session, actor_id, "run.status", f"run:{run_id}", {"status": status}, now)
     return run

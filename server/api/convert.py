@@ -77,6 +77,10 @@ def job(run: Run) -> schemas.Job:
         created_at=run.created_at,
         started_at=run.started_at,
         finished_at=run.finished_at,
+        attempt=run.attempt,
+        heartbeat_at=run.heartbeat_at,
+        lease_expires_at=run.lease_expires_at,
+        progress=run.progress,
     )
 
 

@@ -135,7 +135,14 @@ def report_status(
 
     def write(session) -> Response:
         jobs.update_status(
-            session, run_id, body.status, message=body.message, actor_id=user.id, now=now
+            session,
+            run_id,
+            body.status,
+            message=body.message,
+            actor_id=user.id,
+            now=now,
+            worker=body.worker,
+            attempt=body.attempt,
         )
         session.flush()
         return respond.encode(convert.run_status(registry.run_status(session, run_id)))
@@ -153,12 +160,43 @@ def report_status(
     ),
 )
 def claim(body: schemas.ClaimIn, user: OperatorUser, ctx: Ctx) -> Response:
-    """A trainer worker takes the oldest queued job (it becomes running), or null. If the
-    answer cannot be built, the claim is rolled back: the job stays queued."""
+    """A trainer worker leases the oldest queued job -- or a running one whose lease ran out
+    (its worker died; ``attempt`` grows) -- for ``lease_s`` seconds, or gets null. If the
+    answer cannot be built, the claim is rolled back: the job stays as it was."""
     now = ctx.clock()
 
     def write(session) -> Response:
-        run = jobs.claim_job(session, body.worker, actor_id=user.id, now=now, kind=body.kind)
+        run = jobs.claim_job(
+            session, body.worker, actor_id=user.id, now=now, kind=body.kind, lease_s=body.lease_s
+        )
         return respond.encode(schemas.JobClaim(job=None if run is None else convert.job(run)))
+
+    return ctx.db.run_write(write)
+
+
+@router.post(
+    "/jobs/{job_id}/heartbeat",
+    response_model=schemas.HeartbeatOut,
+    responses={**NOT_FOUND, **CONFLICT},
+)
+def heartbeat(job_id: RunId, body: schemas.HeartbeatIn, user: OperatorUser, ctx: Ctx) -> Response:
+    """The worker holding a job renews its lease and reports progress. ``stop`` is true once
+    an operator cancelled the job; 409 when another attempt holds it (stop, write nothing)."""
+    now = ctx.clock()
+
+    def write(session) -> Response:
+        run = jobs.heartbeat(
+            session,
+            job_id,
+            worker=body.worker,
+            attempt=body.attempt,
+            progress=body.progress,
+            message=body.message,
+            now=now,
+            lease_s=body.lease_s,
+        )
+        return respond.encode(
+            schemas.HeartbeatOut(job=convert.job(run), stop=run.status == "cancelled")
+        )
 
     return ctx.db.run_write(write)

@@ -284,14 +284,39 @@ class RunStatusOut(BaseModel):
     last_judgement_id: int | None
 
 
+LeaseSeconds = Annotated[
+    float,
+    Field(
+        ge=5.0,
+        le=3600.0,
+        allow_inf_nan=False,
+        description="seconds the job stays leased to this worker without another heartbeat",
+    ),
+]
+Attempt = Annotated[int, Field(ge=1, description="the claim's attempt number (fencing token)")]
+
+
 class RunStatusIn(Request):
     status: Literal["running", "done", "failed"]
     message: _text(10_000, min_length=0) | None = None
+    worker: _text(200) | None = Field(None, description="the reporting worker, with attempt")
+    attempt: Attempt | None = Field(
+        None, description="the lease the report is made under; a stale one is refused (409)"
+    )
 
 
 class ClaimIn(Request):
     worker: _text(200)
     kind: _text(64) | None = None
+    lease_s: LeaseSeconds = 60.0
+
+
+class HeartbeatIn(Request):
+    worker: _text(200)
+    attempt: Attempt
+    progress: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
+    message: _text(10_000, min_length=0) | None = None
+    lease_s: LeaseSeconds = 60.0
 
 
 # -- operators ------------------------------------------------------------------------------
@@ -313,10 +338,19 @@ class Job(BaseModel):
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
+    attempt: int
+    heartbeat_at: datetime | None
+    lease_expires_at: datetime | None
+    progress: float | None
 
 
 class JobClaim(BaseModel):
     job: Job | None
+
+
+class HeartbeatOut(BaseModel):
+    job: Job
+    stop: bool = Field(description="true when the job was cancelled: checkpoint and stop")
 
 
 # -- admins ---------------------------------------------------------------------------------

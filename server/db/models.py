@@ -126,12 +126,18 @@ class Run(Base):
 
     ``kind`` names the algorithm (e.g. "fapl", "apl"); ``config`` is its JSON configuration.
     Status moves queued → running → done | failed; queued or running → cancelled.
+
+    A running job is leased: its worker renews ``lease_expires_at`` with each heartbeat
+    (``heartbeat_at``, ``progress``). A job whose lease ran out (a dead worker) is claimed
+    again by the next worker; ``attempt`` counts the claims and fences the old worker out:
+    its heartbeats and status reports name a stale attempt and are refused.
     """
 
     __tablename__ = "runs"
     __table_args__ = (
         CheckConstraint(_in("status", RUN_STATUSES), name="status"),
         Index("ix_runs_status_id", "status", "id"),
+        Index("ix_runs_status_lease", "status", "lease_expires_at"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -144,6 +150,10 @@ class Run(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column()
     finished_at: Mapped[datetime | None] = mapped_column()
+    attempt: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    heartbeat_at: Mapped[datetime | None] = mapped_column()
+    lease_expires_at: Mapped[datetime | None] = mapped_column()
+    progress: Mapped[float | None] = mapped_column(Float)
 
 
 class Segment(Base):

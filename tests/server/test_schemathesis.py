@@ -12,6 +12,7 @@ schemathesis infers.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 import pytest
 import schemathesis
@@ -32,6 +33,9 @@ STATEFUL_STEPS = 8
 # well-typed but wrong in context (a pair of one segment with itself, a run id that does not
 # exist, an all-digit rater name); JSON Schema cannot say that, so this check is left out.
 EXCLUDED = [schemathesis.checks.positive_data_acceptance]
+
+
+STOPPED_CLOCK = datetime(2026, 6, 1, 12, 0, tzinfo=UTC)
 
 
 @dataclass
@@ -94,7 +98,10 @@ def fuzzed(request, tmp_path_factory):
         settings_ = Settings.from_env(
             {}, db_url=url, store_dir=tmp / "store", gold_rate=0.25, export_tmp_dir=tmp / "x"
         )
-        app = create_app(settings_, db=db)
+        # A stopped clock: an answer must not depend on how long the scenario took (a job
+        # claimed with a 5 s lease is claimable again once 5 s passed), or Hypothesis
+        # cannot replay a scenario.
+        app = create_app(settings_, db=db, clock=lambda: STOPPED_CLOCK)
         fuzz = Fuzzed(app=app, admin_token=token, database=db)
         with TestClient(app) as c:
             _seed(c, fuzz.headers)
@@ -170,15 +177,36 @@ def test_stateful_scenarios_follow_the_links(fuzzed):
 def _reset(fuzz: Fuzzed) -> None:
     """Delete everything but the admin account, then seed again."""
     from fastapi.testclient import TestClient
-    from sqlalchemy import delete
+    from sqlalchemy import Integer, delete, text
 
-    from server.db.models import Assignment, AuditLog, Judgement, Query, Rater, Run, Segment
+    from server.db.models import (
+        Assignment,
+        AuditLog,
+        Base,
+        Judgement,
+        Query,
+        Rater,
+        Run,
+        Segment,
+    )
 
     with fuzz.database.write() as s:
         admin = s.query(Rater.id).filter(Rater.name == "fuzz-admin").scalar()
         for table in (Judgement, Assignment, Query, Segment, AuditLog, Run):
             s.execute(delete(table))
         s.execute(delete(Rater).where(Rater.id != admin))
+        if s.bind.dialect.name == "postgresql":
+            # Sequences outlive DELETE: restart them, so every scenario sees the same ids
+            # (SQLite reuses max(id) + 1 by itself).
+            for table in Base.metadata.sorted_tables:
+                column = table.c.get("id")
+                if column is not None and isinstance(column.type, Integer):
+                    s.execute(
+                        text(
+                            f"SELECT setval(pg_get_serial_sequence('{table.name}', 'id'), "
+                            f"COALESCE((SELECT MAX(id) FROM {table.name}), 0) + 1, false)"
+                        )
+                    )
     _seed(TestClient(fuzz.app), fuzz.headers)
 
 

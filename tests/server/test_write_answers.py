@@ -78,6 +78,7 @@ def test_every_write_route_rolls_back_when_its_answer_fails(api, snapshot, monke
         ("POST", "/queries/{query_id}/cancel", f"/queries/{q3}/cancel", op, None),
         ("POST", "/jobs", "/jobs", op, {"kind": "apl", "config": {"seed": 1}}),
         ("POST", "/jobs/claim", "/jobs/claim", op, {"worker": "w1"}),
+        ("POST", "/jobs/{job_id}/heartbeat", f"/jobs/{job}/heartbeat", op, {"worker": "w1", "attempt": 1, "progress": 0.5}),
         ("POST", "/runs/{run_id}/status", f"/runs/{job}/status", op, {"status": "running", "message": "x"}),
         ("POST", "/runs/{run_id}/metrics", f"/runs/{job}/metrics", op, {"points": [point]}),
         ("POST", "/demonstrations", "/demonstrations", ann, {"steps": steps}),
@@ -111,5 +112,5 @@ def test_every_write_route_rolls_back_when_its_answer_fails(api, snapshot, monke
             # The worker that got the 500 never owned the job: this claim got it, running.
             claimed = r.json()["job"]
             assert claimed["id"] == job and claimed["status"] == "running"
-            assert claimed["worker"] == "w1"
+            assert claimed["worker"] == "w1" and claimed["attempt"] == 1
     assert q1 and q2  # registered for the lease and judgement cases
