@@ -208,17 +208,23 @@ class Job:
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
+    attempt: int = 0
+    heartbeat_at: datetime | None = None
+    lease_expires_at: datetime | None = None
+    progress: float | None = None
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> Job:
-        return cls(
-            **{
-                **d,
-                "created_at": _time(d["created_at"]),
-                "started_at": _time(d["started_at"]),
-                "finished_at": _time(d["finished_at"]),
-            }
-        )
+        times = ("created_at", "started_at", "finished_at", "heartbeat_at", "lease_expires_at")
+        return cls(**{**d, **{k: _time(d.get(k)) for k in times}})
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """The answer to a heartbeat: the job, and whether the worker must stop (cancelled)."""
+
+    job: Job
+    stop: bool
 
 
 @dataclass(frozen=True)
@@ -470,6 +476,41 @@ class ApiClient:
 
     def cancel_job(self, job_id: int) -> Job:
         return Job.from_json(self._json("POST", f"/jobs/{job_id}/cancel"))
+
+    def get_job(self, job_id: int) -> Job:
+        return Job.from_json(self._json("GET", f"/jobs/{job_id}"))
+
+    # -- workers --------------------------------------------------------------------------
+
+    def claim_job(self, worker: str, kind: str | None = None, lease_s: float = 60.0) -> Job | None:
+        """Lease the oldest claimable job (queued, or running with an expired lease)."""
+        body = {"worker": worker, "kind": kind, "lease_s": lease_s}
+        job = self._json("POST", "/jobs/claim", json_body=body)["job"]
+        return None if job is None else Job.from_json(job)
+
+    def heartbeat(
+        self,
+        job: Job,
+        *,
+        progress: float | None = None,
+        message: str | None = None,
+        lease_s: float = 60.0,
+    ) -> Heartbeat:
+        """Renew ``job``'s lease (as claimed: its worker and attempt); 409 once it was lost."""
+        body = {
+            "worker": job.worker,
+            "attempt": job.attempt,
+            "progress": progress,
+            "message": message,
+            "lease_s": lease_s,
+        }
+        d = self._json("POST", f"/jobs/{job.id}/heartbeat", json_body=body)
+        return Heartbeat(job=Job.from_json(d["job"]), stop=d["stop"])
+
+    def report_status(self, job: Job, status: str, message: str | None = None) -> RunStatus:
+        """running / done / failed, under ``job``'s lease (a stale attempt is 409)."""
+        body = {"status": status, "message": message, "worker": job.worker, "attempt": job.attempt}
+        return RunStatus(**self._json("POST", f"/runs/{job.id}/status", json_body=body))
 
     def run_status(self, run_id: int) -> RunStatus:
         return RunStatus(**self._json("GET", f"/runs/{run_id}/status"))

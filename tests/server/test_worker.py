@@ -1,0 +1,112 @@
+"""``fapl worker`` end to end: a real service, a real worker process, a real (tiny) training
+run. The job is claimed, its lease renewed with progress, it finishes as done; a bad config
+fails the job with the field's name; cancel stops the child at its next heartbeat."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+from conftest import REPO
+
+V = "/api/v1"
+TINY = {
+    "humans": 2,
+    "episodes": 6,
+    "num_envs": 2,
+    "demos": 2,
+    "learning_starts": 0,
+    "buffer_capacity": 5_000,
+    "batch_size": 32,
+    "updates_per_step": 0.25,
+    "eval_every": 6,
+    "eval_episodes": 2,
+    "tensorboard": False,
+    "sac": {"hidden_sizes": [32, 32]},
+}
+
+
+def worker(base_url: str, token_file, runs, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "fapl", "worker", "--url", base_url, "--token-file",
+         str(token_file), "--runs-dir", str(runs), "--poll", "0.5", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=REPO,
+    )  # fmt: skip
+
+
+def wait_for(client, job_id, statuses, timeout=180):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"{V}/jobs/{job_id}").json()
+        if job["status"] in statuses:
+            return job
+        time.sleep(0.5)
+    raise AssertionError(f"job {job_id} never became {statuses}: {job}")
+
+
+@pytest.fixture
+def service(db_url, tmp_path, served):
+    with served(db_url, tmp_path) as s:
+        token_file = tmp_path / "token"
+        token_file.write_text(s.admin_token)
+        headers = {"Authorization": f"Bearer {s.admin_token}"}
+        with httpx.Client(base_url=s.base_url, headers=headers, timeout=30) as c:
+            yield s, c, token_file
+
+
+def test_a_worker_runs_a_queued_job_to_done_and_fails_a_bad_one(service, tmp_path):
+    s, c, token_file = service
+    good = c.post(f"{V}/jobs", json={"kind": "sac", "config": TINY}).json()
+    bad = c.post(f"{V}/jobs", json={"kind": "sac", "config": {"humans": -3}}).json()
+    runs = tmp_path / "runs"
+    # --heartbeat 1: the test sees progress reported while the job runs.
+    proc = worker(s.base_url, token_file, runs, "--once", "--lease", "10", "--heartbeat", "1")
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, out
+    job = c.get(f"{V}/jobs/{good['id']}").json()
+    assert job["status"] == "done", (job, out)
+    assert job["attempt"] == 1 and job["progress"] == 1.0 and job["lease_expires_at"] is None
+    assert "trained 6 episodes" in job["message"]
+    assert (runs / f"job-{good['id']}" / "checkpoint").is_dir()
+    assert (runs / f"job-{good['id']}" / "summary.json").is_file()
+
+    proc = worker(s.base_url, token_file, runs, "--once")
+    out, _ = proc.communicate(timeout=120)
+    failed = c.get(f"{V}/jobs/{bad['id']}").json()
+    assert failed["status"] == "failed" and "humans" in failed["message"], (failed, out)
+
+    proc = worker(s.base_url, token_file, runs, "--once")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and "no job waiting" in out
+
+
+def test_cancel_stops_the_training_child(service, tmp_path):
+    s, c, token_file = service
+    long = {**TINY, "episodes": 100_000, "eval_every": 0}
+    job = c.post(f"{V}/jobs", json={"kind": "sac", "config": long}).json()
+    proc = worker(s.base_url, token_file, tmp_path / "runs", "--lease", "10", "--heartbeat", "1")
+    try:
+        wait_for(c, job["id"], ("running",))
+        time.sleep(3)  # the child is training
+        assert c.post(f"{V}/jobs/{job['id']}/cancel").json()["status"] == "cancelled"
+        deadline = time.monotonic() + 60
+        lines = []
+        assert proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if f"job {job['id']}: cancelled" in line:
+                break
+        else:
+            raise AssertionError("".join(lines))
+        assert c.get(f"{V}/jobs/{job['id']}").json()["status"] == "cancelled"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    assert proc.returncode == 0

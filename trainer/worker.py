@@ -1,0 +1,305 @@
+"""``fapl worker``: run the training jobs operators queue, through the service's HTTP API.
+
+A worker is a client of the service like the UI (an operator token; it never opens the
+database). Its loop::
+
+    claim a job (a lease of --lease seconds)  ──none──▶ wait --poll seconds, again
+        │
+        ▼
+    train it in a child process, in RUNS_DIR/job-<id>  (resuming there if a checkpoint
+        │                                              exists: a job taken over from a
+        │                                              worker that died)
+        ├── every --heartbeat s: renew the lease, report progress and the child's last line
+        │       ├── stop (an operator cancelled): SIGTERM the child, which checkpoints
+        │       └── 409 (the lease was lost): SIGTERM the child, write nothing more
+        ▼
+    report done (with the final evaluation) or failed (with the child's last lines)
+
+The child is ``python -m trainer.worker --child CONFIG.json``: :func:`trainer.train.train`
+on the job's config, so a SIGTERM reaches the training loop's own checkpoint-and-exit. The
+child asks the kernel for a SIGTERM when its parent dies (``PR_SET_PDEATHSIG``), so a worker
+killed with ``kill -9`` leaves no orphan training, and the checkpoint the child writes is
+where the next worker resumes once the lease has run out.
+
+Job kinds: ``sac`` (the job's ``config`` is :class:`trainer.config.TrainConfig` fields;
+``out`` is set by the worker). The preference-learning kinds come with the FAPL/APL loops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["KINDS", "register", "run_job", "work"]
+
+#: Job kinds a worker can run.
+KINDS = ("sac",)
+_PROGRESS = re.compile(r"episodes?\s+(\d+)\s*/\s*(\d+)")
+_PR_SET_PDEATHSIG = 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "worker",
+        help="run queued training jobs (claims them through the service's API)",
+        description="Claim queued training jobs through the service's API and run them, "
+        "renewing each job's lease with heartbeats; a job whose worker died is taken over "
+        "and resumed from its checkpoint.",
+    )
+    p.add_argument(
+        "--url",
+        default=os.environ.get("FAPL_URL", "http://127.0.0.1:8000"),
+        help="the service's base URL (env FAPL_URL; default http://127.0.0.1:8000)",
+    )
+    p.add_argument(
+        "--token-file",
+        type=Path,
+        default=None,
+        help="file holding an operator or admin token (else env FAPL_TOKEN)",
+    )
+    p.add_argument(
+        "--runs-dir",
+        type=Path,
+        default=Path("runs/jobs"),
+        help="where each job's run directory job-<id> goes (runs/jobs); workers "
+        "that take over each other's jobs must share it",
+    )
+    p.add_argument("--kind", choices=KINDS, default=None, help="claim only jobs of this kind")
+    p.add_argument("--name", default=None, help="worker name (default host:pid)")
+    p.add_argument(
+        "--lease",
+        type=float,
+        default=60.0,
+        help="seconds a job stays leased without a heartbeat (60)",
+    )
+    p.add_argument(
+        "--heartbeat",
+        type=float,
+        default=None,
+        help="seconds between heartbeats (default: a third of --lease)",
+    )
+    p.add_argument("--poll", type=float, default=5.0, help="seconds between claims when idle (5)")
+    p.add_argument(
+        "--once", action="store_true", help="exit after one job, or at once when none is waiting"
+    )
+    p.add_argument("--child", type=Path, default=None, help=argparse.SUPPRESS)
+    p.set_defaults(handler=_handle)
+
+
+def _token(args: argparse.Namespace) -> str | None:
+    if args.token_file is not None:
+        try:
+            return args.token_file.read_text().strip()
+        except OSError as exc:
+            raise SystemExit(f"fapl worker: cannot read --token-file: {exc}") from None
+    return os.environ.get("FAPL_TOKEN")
+
+
+def _handle(args: argparse.Namespace) -> int:
+    if args.child is not None:
+        return _child(args.child)
+    from server.client import ApiClient
+
+    token = _token(args)
+    if not token:
+        print("fapl worker: no token: give --token-file or set FAPL_TOKEN", file=sys.stderr)
+        return 2
+    if not 5.0 <= args.lease <= 3600.0 or args.poll <= 0:
+        print("fapl worker: --lease must be 5..3600 s and --poll > 0", file=sys.stderr)
+        return 2
+    beat = args.heartbeat if args.heartbeat is not None else args.lease / 3
+    if not 0 < beat < args.lease:
+        print("fapl worker: --heartbeat must be > 0 and below --lease", file=sys.stderr)
+        return 2
+    name = args.name or f"{socket.gethostname()}:{os.getpid()}"
+    with ApiClient(args.url, token) as api:
+        return work(
+            api,
+            name,
+            args.runs_dir,
+            kind=args.kind,
+            lease_s=args.lease,
+            heartbeat_s=beat,
+            poll_s=args.poll,
+            once=args.once,
+        )
+
+
+def _say(message: str) -> None:
+    print(f"fapl worker: {message}", flush=True)
+
+
+def work(
+    api: Any,
+    name: str,
+    runs_dir: Path,
+    *,
+    kind: str | None = None,
+    lease_s: float = 60.0,
+    heartbeat_s: float = 20.0,
+    poll_s: float = 5.0,
+    once: bool = False,
+) -> int:
+    """Claim and run jobs until interrupted (or, with ``once``, one job / none waiting)."""
+    stopping = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stopping.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        _say(f"{name} polling {api.base_url} for jobs every {poll_s:g} s")
+        while not stopping.is_set():
+            job = api.claim_job(name, kind=kind, lease_s=lease_s)
+            if job is None:
+                if once:
+                    _say("no job waiting")
+                    return 0
+                stopping.wait(poll_s)
+                continue
+            run_job(api, job, runs_dir, lease_s=lease_s, heartbeat_s=heartbeat_s, stop=stopping)
+            if once:
+                return 0
+        return 0
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _pdeathsig() -> None:  # pragma: no cover - runs in the child before exec
+    """Ask Linux to SIGTERM this process when its parent dies (no-op elsewhere)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def run_job(
+    api: Any,
+    job: Any,
+    runs_dir: Path,
+    *,
+    lease_s: float,
+    heartbeat_s: float,
+    stop: threading.Event | None = None,
+    on_line: Callable[[str], None] | None = None,
+) -> str:
+    """Train ``job`` in a child process under its lease; returns how it ended: "done",
+    "failed", "cancelled", "lost" (another attempt holds it) or "stopped" (this worker was
+    asked to stop: the child checkpointed, the lease runs out and another worker resumes)."""
+    from server.client import ApiUnreachable, Conflict
+
+    if job.kind not in KINDS:
+        api.report_status(job, "failed", f"this worker cannot run jobs of kind {job.kind!r}")
+        return "failed"
+    out = (runs_dir / f"job-{job.id}").resolve()
+    from trainer.config import TrainConfig
+
+    try:  # a bad config fails the job with the field's name, before any child starts
+        TrainConfig.from_dict({**job.config, "out": str(out)})
+    except (TypeError, ValueError) as exc:
+        api.report_status(job, "failed", f"bad config: {exc}")
+        _say(f"job {job.id}: failed, bad config: {exc}")
+        return "failed"
+    out.mkdir(parents=True, exist_ok=True)
+    spec = out / "job.json"
+    resume = (out / "checkpoint").exists()
+    spec.write_text(json.dumps({"config": {**job.config, "out": str(out)}, "resume": resume}))
+    how = "resuming from its checkpoint" if resume else "starting"
+    _say(f"job {job.id} ({job.kind}, attempt {job.attempt}): {how} in {out}")
+    child = subprocess.Popen(
+        [sys.executable, "-m", "trainer.worker", "--child", str(spec)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=_pdeathsig,  # noqa: PLW1509 - prctl only, no locks or threads touched
+    )
+    tail: deque[str] = deque(maxlen=20)
+
+    def pump() -> None:
+        assert child.stdout is not None
+        for line in child.stdout:
+            line = line.rstrip("\n")
+            tail.append(line)
+            if on_line is not None:
+                on_line(line)
+
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    ended = None
+    next_beat = time.monotonic() + heartbeat_s
+    while child.poll() is None:
+        if stop is not None and stop.is_set() and ended is None:
+            ended = "stopped"
+            child.send_signal(signal.SIGTERM)
+        if time.monotonic() >= next_beat and ended is None:
+            next_beat = time.monotonic() + heartbeat_s
+            progress = message = None
+            for line in reversed(tail):
+                m = _PROGRESS.search(line)
+                if m and int(m.group(2)) > 0:
+                    progress = min(1.0, int(m.group(1)) / int(m.group(2)))
+                    message = line[-500:]
+                    break
+            try:
+                answer = api.heartbeat(job, progress=progress, message=message, lease_s=lease_s)
+            except ApiUnreachable as exc:  # the service is down: train on, beat again later
+                _say(f"job {job.id}: heartbeat failed ({exc}); retrying")
+            except Conflict as exc:
+                ended = "lost"
+                _say(f"job {job.id}: lease lost ({exc.detail}); stopping the child")
+                child.send_signal(signal.SIGTERM)
+            else:
+                if answer.stop:
+                    ended = "cancelled"
+                    _say(f"job {job.id} was cancelled; the child checkpoints and stops")
+                    child.send_signal(signal.SIGTERM)
+        time.sleep(0.2)
+    reader.join(timeout=5)
+    code = child.returncode
+    if ended is not None:
+        _say(f"job {job.id}: {ended} (child exit {code})")
+        return ended
+    last = "\n".join(tail)[-2000:]
+    status = "done" if code == 0 else "failed"
+    message = (tail[-1] if tail else "") if code == 0 else f"exit {code}: {last}"
+    try:
+        api.report_status(job, status, message[-10_000:])
+    except Conflict as exc:
+        _say(f"job {job.id}: finished but the lease was lost ({exc.detail})")
+        return "lost"
+    _say(f"job {job.id}: {status}")
+    return status
+
+
+def _child(spec_path: Path) -> int:
+    """The training process of one job (see the module docstring)."""
+    from trainer.config import TrainConfig
+    from trainer.train import train
+
+    spec = json.loads(spec_path.read_text())
+    cfg = TrainConfig.from_dict(spec["config"])
+    result = train(cfg, resume=bool(spec["resume"]))
+    ev = result.final_eval or {}
+    summary = ", ".join(f"{k} {ev[k]:.3f}" for k in ("success_rate", "collision_rate") if k in ev)
+    print(f"trained {result.episodes} episodes -> {result.out}; eval {summary or 'none'}")
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m trainer.worker")
+    sub = parser.add_subparsers()
+    register(sub)
+    sys.exit(_handle(parser.parse_args(["worker", *sys.argv[1:]])))
