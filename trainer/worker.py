@@ -16,10 +16,12 @@ database). Its loop::
     report done (with the final evaluation) or failed (with the child's last lines)
 
 The child is ``python -m trainer.worker --child CONFIG.json``: :func:`trainer.train.train`
-on the job's config, so a SIGTERM reaches the training loop's own checkpoint-and-exit. The
-child asks the kernel for a SIGTERM when its parent dies (``PR_SET_PDEATHSIG``), so a worker
-killed with ``kill -9`` leaves no orphan training, and the checkpoint the child writes is
-where the next worker resumes once the lease has run out.
+on the job's config, so a SIGTERM reaches the training loop's own checkpoint-and-exit. Its
+output goes to ``job-<id>/train.log`` (appended across attempts), which the worker tails
+into its own log and reads its progress from. The child sends itself one SIGTERM when its
+parent is gone, so a worker killed with ``kill -9`` leaves no orphan training, and the
+checkpoint the child writes then is where the next worker resumes once the lease has run
+out.
 
 Job kinds: ``sac`` (the job's ``config`` is :class:`trainer.config.TrainConfig` fields;
 ``out`` is set by the worker). The preference-learning kinds come with the FAPL/APL loops.
@@ -28,8 +30,6 @@ Job kinds: ``sac`` (the job's ``config`` is :class:`trainer.config.TrainConfig` 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import json
 import os
 import re
@@ -49,7 +49,6 @@ __all__ = ["KINDS", "register", "run_job", "work"]
 #: Job kinds a worker can run.
 KINDS = ("sac",)
 _PROGRESS = re.compile(r"episodes?\s+(\d+)\s*/\s*(\d+)")
-_PR_SET_PDEATHSIG = 1
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -180,10 +179,21 @@ def work(
             signal.signal(s, handler)
 
 
-def _pdeathsig() -> None:  # pragma: no cover - runs in the child before exec
-    """Ask Linux to SIGTERM this process when its parent dies (no-op elsewhere)."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+def _stop_when_orphaned(poll_s: float = 0.5) -> None:
+    """In the child: SIGTERM this process once, when the worker that started it is gone.
+
+    Polling the parent id, not ``PR_SET_PDEATHSIG``: that signal comes again each time the
+    child is handed to another thread of a dying multi-threaded parent, and a second
+    SIGTERM makes training stop at once, without its checkpoint.
+    """
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="orphan-watch", daemon=True).start()
 
 
 def run_job(
@@ -219,22 +229,38 @@ def run_job(
     spec.write_text(json.dumps({"config": {**job.config, "out": str(out)}, "resume": resume}))
     how = "resuming from its checkpoint" if resume else "starting"
     _say(f"job {job.id} ({job.kind}, attempt {job.attempt}): {how} in {out}")
-    child = subprocess.Popen(
-        [sys.executable, "-m", "trainer.worker", "--child", str(spec)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        preexec_fn=_pdeathsig,  # noqa: PLW1509 - prctl only, no locks or threads touched
-    )
+    # The child writes to a log file in its run directory, not to a pipe: a pipe whose
+    # reader died (a worker killed with -9) would break the child's next progress line
+    # before it could write its checkpoint. The worker tails the file.
+    log_path = out / "train.log"
+    with open(log_path, "a") as log:
+        start = log.tell()
+        child = subprocess.Popen(
+            [sys.executable, "-m", "trainer.worker", "--child", str(spec)],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
     tail: deque[str] = deque(maxlen=20)
 
     def pump() -> None:
-        assert child.stdout is not None
-        for line in child.stdout:
-            line = line.rstrip("\n")
-            tail.append(line)
-            if on_line is not None:
-                on_line(line)
+        with open(log_path) as f:
+            f.seek(start)
+            while True:
+                line = f.readline()
+                if not line:
+                    if child.poll() is not None:
+                        line = f.readline()
+                        if not line:
+                            return
+                    else:
+                        time.sleep(0.1)
+                        continue
+                line = line.rstrip("\n")
+                tail.append(line)
+                print(f"[job {job.id}] {line}", flush=True)  # the worker's log shows the run's
+                if on_line is not None:
+                    on_line(line)
 
     reader = threading.Thread(target=pump, daemon=True)
     reader.start()
@@ -289,6 +315,7 @@ def _child(spec_path: Path) -> int:
     from trainer.config import TrainConfig
     from trainer.train import train
 
+    _stop_when_orphaned()
     spec = json.loads(spec_path.read_text())
     cfg = TrainConfig.from_dict(spec["config"])
     result = train(cfg, resume=bool(spec["resume"]))

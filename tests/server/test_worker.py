@@ -110,3 +110,79 @@ def test_cancel_stops_the_training_child(service, tmp_path):
         proc.terminate()
         proc.wait(timeout=30)
     assert proc.returncode == 0
+
+
+def read_until(proc, needle, timeout=120):
+    """Lines of ``proc``'s output up to one containing ``needle``."""
+    deadline, lines = time.monotonic() + timeout, []
+    assert proc.stdout is not None
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line and proc.poll() is not None:
+            break
+        lines.append(line)
+        if needle in line:
+            return lines
+    raise AssertionError(f"no {needle!r} in:\n" + "".join(lines))
+
+
+# SQLite only: the lease and takeover rules themselves run on PostgreSQL in test_job_leases.
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_kill_9_of_a_worker_is_resumed_by_another_to_the_uninterrupted_result(service, tmp_path):
+    """The dead worker's child checkpoints on its way down; the job's lease runs out, a
+    second worker takes it over, resumes from that checkpoint and ends exactly where an
+    uninterrupted run of the same config ends."""
+    import signal
+
+    import torch
+
+    from trainer.config import TrainConfig
+    from trainer.train import load_agent, train
+
+    s, c, token_file = service
+    config = {**TINY, "episodes": 24, "eval_every": 0, "progress_every": 0.5}
+    job = c.post(f"{V}/jobs", json={"kind": "sac", "config": config}).json()
+    runs = tmp_path / "runs"
+    first = worker(s.base_url, token_file, runs, "--lease", "5", "--heartbeat", "1", "--name", "a")
+    try:
+        read_until(first, " eta ")  # a summary line: the child is training
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=10)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert c.get(f"{V}/jobs/{job['id']}").json()["status"] == "running"  # nobody knows yet
+    checkpoint = runs / f"job-{job['id']}" / "checkpoint"
+    deadline = time.monotonic() + 60
+    while not (checkpoint / "agent.pt").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)  # the orphaned child got SIGTERM and is writing its checkpoint
+
+    from datetime import UTC, datetime
+
+    expires = datetime.fromisoformat(c.get(f"{V}/jobs/{job['id']}").json()["lease_expires_at"])
+    time.sleep(max(0.0, (expires - datetime.now(UTC)).total_seconds()) + 0.5)
+    second = worker(s.base_url, token_file, runs, "--once", "--lease", "5", "--name", "b")
+    out, _ = second.communicate(timeout=240)
+    assert "resuming from its checkpoint" in out, out
+    done = c.get(f"{V}/jobs/{job['id']}").json()
+    assert done["status"] == "done" and done["worker"] == "b" and done["attempt"] == 2, done
+
+    alone = train(TrainConfig.from_dict({**config, "out": str(tmp_path / "alone")}))
+    resumed = load_agent(runs / f"job-{job['id']}")
+    reference = load_agent(alone.out)
+
+    def same(a, b, where="agent"):
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, b), where
+        elif isinstance(a, dict):
+            assert a.keys() == b.keys(), where
+            for k in a:
+                same(a[k], b[k], f"{where}.{k}")
+        elif isinstance(a, list | tuple):
+            assert len(a) == len(b), where
+            for i, (x, y) in enumerate(zip(a, b, strict=True)):
+                same(x, y, f"{where}[{i}]")
+        else:
+            assert a == b, where
+
+    same(resumed.state_dict(), reference.state_dict())  # parameters, Adam, RNG streams
