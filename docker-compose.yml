@@ -1,12 +1,16 @@
-# A fapl deployment: PostgreSQL, the labelling service (`fapl serve`) and a trainer worker.
+# A fapl deployment: PostgreSQL, the labelling service (`fapl serve`), the web UI
+# (`fapl web`) and a trainer worker (`fapl worker`).
 #
-#   docker compose up -d --build                   # db + server on http://127.0.0.1:8000
-#   docker compose exec server fapl raters add admin --role admin   # prints a one-time token
+#   docker compose up -d --build        # db + server on :8000 + web UI on :8001
+#   docker compose exec server fapl raters add admin --role admin    # prints a one-time token
+#   docker compose exec server fapl raters add worker --role operator   # the worker's token
+#   FAPL_WORKER_TOKEN=<that token> docker compose --profile trainer up -d trainer
 #   docker compose logs -f server
 #
 # The server migrates the database on start (`fapl serve` runs `fapl db upgrade` first).
-# Secrets: set FAPL_DB_PASSWORD in the environment or an .env file beside this file.
-# The trainer worker is behind the "trainer" profile: see its note below.
+# Secrets: set FAPL_DB_PASSWORD and FAPL_WORKER_TOKEN in the environment or an .env file
+# beside this file. More workers: `docker compose --profile trainer up -d --scale trainer=3`
+# (they share the runs volume, so one can resume a job another's death left behind).
 # docs/server.md describes every setting (FAPL_* variables) and the API.
 
 name: fapl
@@ -24,8 +28,10 @@ x-fapl-image: &fapl-image
       COPY envsim envsim
       COPY trainer trainer
       COPY server server
+      COPY web web
       RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu .
-      RUN useradd --create-home fapl && mkdir -p /data/store && chown fapl /data/store
+      RUN useradd --create-home fapl && mkdir -p /data/store /data/runs \
+          && chown fapl /data/store /data/runs
       USER fapl
 
 x-fapl-env: &fapl-env
@@ -69,23 +75,37 @@ services:
       retries: 6
     restart: unless-stopped
 
-  # Placeholder. The worker that claims queued jobs (POST /api/v1/jobs/claim) and runs
-  # them arrives with the trainer issues; until then this service only prints the
-  # trainer's options (`fapl train --help`) and exits. It shares the segment store with the
-  # server (the trainer writes segments, the server replays them). Start it explicitly:
-  #   docker compose --profile trainer up trainer
-  trainer:
+  # The browser UI: raters label, operators launch and watch jobs, admins export. A client
+  # of the server's API only (each person signs in with their own token).
+  ui:
     <<: *fapl-image
-    profiles: ["trainer"]
-    command: ["fapl", "train", "--help"]
-    environment:
-      <<: *fapl-env
-    volumes:
-      - store:/data/store
+    command: ["fapl", "web", "--api", "http://server:8000", "--host", "0.0.0.0", "--port", "8001"]
+    ports:
+      - "127.0.0.1:8001:8001"
     depends_on:
       server:
         condition: service_healthy
+    restart: unless-stopped
+
+  # A trainer worker: claims queued jobs through the API (an operator token, never the
+  # database), trains each under a lease renewed by heartbeats, and resumes a job whose
+  # worker died from its checkpoint in the shared runs volume. Start it explicitly:
+  #   FAPL_WORKER_TOKEN=... docker compose --profile trainer up -d trainer
+  trainer:
+    <<: *fapl-image
+    profiles: ["trainer"]
+    command: ["fapl", "worker", "--url", "http://server:8000", "--runs-dir", "/data/runs"]
+    environment:
+      FAPL_TOKEN: ${FAPL_WORKER_TOKEN:?set FAPL_WORKER_TOKEN to an operator token}
+    volumes:
+      - store:/data/store
+      - runs:/data/runs
+    depends_on:
+      server:
+        condition: service_healthy
+    restart: unless-stopped
 
 volumes:
   pgdata:
   store:
+  runs:

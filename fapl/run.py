@@ -28,7 +28,9 @@ import argparse
 import itertools
 import os
 import shutil
+import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -66,6 +68,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="port of the web UI (8001; any free one when --api-port is 0)",
     )
     p.add_argument("--no-ui", action="store_true", help="serve the API only, without the web UI")
+    p.add_argument(
+        "--no-worker",
+        action="store_true",
+        help="do not start the local trainer worker that runs the jobs operators launch",
+    )
     p.add_argument(
         "--no-serve", action="store_true", help="prepare everything, print how to serve, exit"
     )
@@ -332,6 +339,58 @@ def _rater_token(db_url: str, token_file: Path) -> str:
     return token
 
 
+class LocalWorker:
+    """The embedded default's trainer worker: a ``fapl worker`` child process that runs the
+    jobs operators launch (in ``ROOT/jobs``), started again if it dies, stopped with us.
+    Its log is ``ROOT/worker.log``."""
+
+    def __init__(self, api_url: str, token_file: Path, root: Path) -> None:
+        self.command = [
+            sys.executable, "-m", "fapl", "worker", "--url", api_url,
+            "--token-file", str(token_file), "--runs-dir", str(root / "jobs"),
+        ]  # fmt: skip
+        self.log_path = root / "worker.log"
+        self._stop = threading.Event()
+        self._proc: subprocess.Popen | None = None
+        self._thread = threading.Thread(target=self._supervise, name="worker", daemon=True)
+
+    def start(self) -> None:
+        _say(f"trainer worker started (jobs in {self.command[-1]}, log {self.log_path})")
+        self._thread.start()
+
+    def _supervise(self) -> None:
+        backoff = 1.0
+        with open(self.log_path, "a") as log:
+            while not self._stop.is_set():
+                started = time.monotonic()
+                # Its own session: a Ctrl-C in the terminal reaches fapl run, which stops
+                # the worker with one SIGTERM, not the worker and its training child at once.
+                self._proc = subprocess.Popen(
+                    self.command,
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
+                code = self._proc.wait()
+                if self._stop.is_set():
+                    return
+                backoff = 1.0 if time.monotonic() - started > 60 else min(backoff * 2, 60.0)
+                _say(f"the trainer worker exited ({code}); starting it again in {backoff:g} s")
+                self._stop.wait(backoff)
+
+    def stop(self) -> None:
+        self._stop.set()
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            proc.terminate()  # the worker SIGTERMs its training child, which checkpoints
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        self._thread.join(timeout=5)
+
+
 def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_file: Path) -> int:
     """Start the web UI in this process (its own threads), then serve the API here."""
     from fapl.cli import main as fapl_main
@@ -346,7 +405,14 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
     except OSError as exc:
         print(f"fapl run: the web UI: {exc} (choose another with --ui-port)", file=sys.stderr)
         return 1
+    worker = (
+        None
+        if args.no_worker
+        else LocalWorker(f"http://{args.host}:{api_port}", admin_file, args.dir)
+    )
     try:
+        if worker is not None:
+            worker.start()
         _say(f"web UI on {ui.url}")
         _say(f"  rater link: {ui.invite_link(rater)}")
         if admin_file.exists():
@@ -357,4 +423,6 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
         )
         return fapl_main(serve + ["--ui-url", ui.url, "--public-url", ui.public_url])
     finally:
+        if worker is not None:
+            worker.stop()
         ui.stop()

@@ -26,7 +26,7 @@ def compose() -> dict:
 def _env(service: dict) -> dict[str, str]:
     """The service's environment with ${VAR:-default} replaced by its default."""
     env = service.get("environment", {})
-    return {k: re.sub(r"\$\{\w+:-([^}]*)\}", r"\1", str(v)) for k, v in env.items()}
+    return {k: re.sub(r"\$\{\w+:[-?]([^}]*)\}", r"\1", str(v)) for k, v in env.items()}
 
 
 def _parse(command: list[str]):
@@ -36,7 +36,7 @@ def _parse(command: list[str]):
 
 def test_services_and_volumes(compose):
     services = compose["services"]
-    assert set(services) == {"db", "server", "trainer"}
+    assert set(services) == {"db", "server", "ui", "trainer"}
     assert services["db"]["image"].startswith("postgres:")
     assert "healthcheck" in services["db"]
     assert services["server"]["depends_on"]["db"]["condition"] == "service_healthy"
@@ -45,7 +45,7 @@ def test_services_and_volumes(compose):
             assert volume.split(":")[0] in compose["volumes"], volume
     build = services["server"]["build"]
     assert "pip install" in build["dockerfile_inline"]
-    for package in ("fapl", "envsim", "trainer", "server"):
+    for package in ("fapl", "envsim", "trainer", "server", "web"):
         assert f"COPY {package} {package}" in build["dockerfile_inline"]
 
 
@@ -63,18 +63,27 @@ def test_server_command_is_fapl_serve_with_valid_settings(compose):
     assert f":{settings.api_port}/healthz" in " ".join(server["healthcheck"]["test"])
 
 
-def test_trainer_placeholder_is_a_valid_command_behind_a_profile(compose, capsys):
-    trainer = compose["services"]["trainer"]
+def test_ui_is_fapl_web_against_the_server(compose):
+    ui, server = compose["services"]["ui"], compose["services"]["server"]
+    args = _parse(ui["command"])
+    assert args.command == "web" and args.host == "0.0.0.0"
+    assert args.api == f"http://server:{server['ports'][0].rsplit(':', 1)[1]}"
+    assert int(ui["ports"][0].rsplit(":", 1)[1]) == args.port
+    assert ui["depends_on"]["server"]["condition"] == "service_healthy"
+
+
+def test_trainer_is_a_worker_behind_a_profile_with_a_shared_runs_volume(compose):
+    trainer, server = compose["services"]["trainer"], compose["services"]["server"]
     assert trainer["profiles"] == ["trainer"]  # not started by a plain `docker compose up`
-    command = trainer["command"]
-    assert command[:2] == ["fapl", "train"]
-    # `--help` makes argparse print the trainer's options and exit with status 0
-    with pytest.raises(SystemExit) as exited:
-        _parse(command)
-    assert exited.value.code == 0
-    assert "usage: fapl train" in capsys.readouterr().out
-    assert "FAPL_DB_URL" in trainer["environment"]
-    assert "arrives with the trainer issues" in COMPOSE.read_text()
+    args = _parse(trainer["command"])
+    assert args.command == "worker" and args.handler.__module__ == "trainer.worker"
+    assert args.url == f"http://server:{server['ports'][0].rsplit(':', 1)[1]}"
+    mounts = dict(v.split(":", 1) for v in trainer["volumes"])
+    assert mounts["runs"] == str(args.runs_dir)  # workers resume each other's checkpoints
+    # the worker reads its token from FAPL_TOKEN, which compose refuses to leave empty
+    assert "FAPL_TOKEN" in trainer["environment"]
+    assert ":?" in trainer["environment"]["FAPL_TOKEN"]
+    assert "FAPL_TOKEN" in Path(args.handler.__code__.co_filename).read_text()
 
 
 def test_healthz_route_exists(tmp_path):

@@ -154,6 +154,8 @@ def work(
     once: bool = False,
 ) -> int:
     """Claim and run jobs until interrupted (or, with ``once``, one job / none waiting)."""
+    from server.client import ApiUnreachable
+
     stopping = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -162,8 +164,19 @@ def work(
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         _say(f"{name} polling {api.base_url} for jobs every {poll_s:g} s")
+        unreachable = False
         while not stopping.is_set():
-            job = api.claim_job(name, kind=kind, lease_s=lease_s)
+            try:
+                job = api.claim_job(name, kind=kind, lease_s=lease_s)
+            except ApiUnreachable as exc:  # not up yet, or down for a while: wait, try again
+                if not unreachable:
+                    _say(f"the service does not answer ({exc}); retrying every {poll_s:g} s")
+                unreachable = True
+                stopping.wait(poll_s)
+                continue
+            if unreachable:
+                _say("the service answers again")
+                unreachable = False
             if job is None:
                 if once:
                     _say("no job waiting")
@@ -194,6 +207,55 @@ def _stop_when_orphaned(poll_s: float = 0.5) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
     threading.Thread(target=watch, name="orphan-watch", daemon=True).start()
+
+
+#: metrics.csv keys the worker reports to the service as the run's learning curves
+#: (``POST /runs/{id}/metrics``, the operators' plots) -> the curve's name there.
+CURVES = {
+    "charts/eval_success_rate": "success_rate",
+    "charts/eval_discomfort_frequency": "discomfort_frequency",
+    "charts/eval_collision_rate": "collision_rate",
+}
+
+
+class _CurveTail:
+    """New rows of a run's metrics.csv whose key is one of :data:`CURVES`, each reported
+    once: after a takeover, points the service already holds (by step) are not sent again."""
+
+    def __init__(self, api: Any, run_id: int, path: Path) -> None:
+        self.api, self.run_id, self.path, self.offset = api, run_id, path, 0
+        self.last: dict[str, int] = {}
+        cursor = 0
+        while True:
+            points, next_cursor = api.metrics(run_id, after=cursor)
+            for p in points:
+                self.last[p.name] = max(self.last.get(p.name, -1), p.step)
+            if not points or next_cursor == cursor:
+                break
+            cursor = next_cursor
+
+    def report(self) -> int:
+        if not self.path.exists():
+            return 0
+        with open(self.path) as f:
+            f.seek(self.offset)
+            text = f.read()
+        if not text.endswith("\n"):
+            text = text[: text.rfind("\n") + 1]  # a row still being written waits
+        self.offset += len(text.encode())
+        points = []
+        for row in text.splitlines():
+            step, key, value = row.split(",", 2)
+            name = CURVES.get(key)
+            if name is None or not step.isdigit() or int(step) <= self.last.get(name, -1):
+                continue
+            number = float(value)
+            if number == number and abs(number) != float("inf"):  # finite only
+                points.append((int(step), name, number))
+                self.last[name] = int(step)
+        if points:
+            self.api.report_metrics(self.run_id, points)
+        return len(points)
 
 
 def run_job(
@@ -240,6 +302,9 @@ def run_job(
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
+            # Its own session: only this worker signals it, exactly once (a Ctrl-C meant for
+            # the worker must not reach the child too: a second signal skips the checkpoint).
+            start_new_session=True,
         )
     tail: deque[str] = deque(maxlen=20)
 
@@ -262,6 +327,7 @@ def run_job(
                 if on_line is not None:
                     on_line(line)
 
+    curves = _CurveTail(api, job.id, out / "metrics.csv")
     reader = threading.Thread(target=pump, daemon=True)
     reader.start()
     ended = None
@@ -281,6 +347,7 @@ def run_job(
                     break
             try:
                 answer = api.heartbeat(job, progress=progress, message=message, lease_s=lease_s)
+                curves.report()
             except ApiUnreachable as exc:  # the service is down: train on, beat again later
                 _say(f"job {job.id}: heartbeat failed ({exc}); retrying")
             except Conflict as exc:
@@ -298,6 +365,8 @@ def run_job(
     if ended is not None:
         _say(f"job {job.id}: {ended} (child exit {code})")
         return ended
+    if code == 0:
+        curves.report()  # the final evaluation's points
     last = "\n".join(tail)[-2000:]
     status = "done" if code == 0 else "failed"
     message = (tail[-1] if tail else "") if code == 0 else f"exit {code}: {last}"

@@ -28,7 +28,9 @@ CURVES = {
     "reward_model_accuracy": "reward-model accuracy",
     "labels_used": "labels used",
 }
-JOB_KINDS = ("fapl", "apl", "sac")
+#: What `fapl worker` runs today (trainer.worker.KINDS; web never imports trainer, a test
+#: keeps the two equal). FAPL / APL come with the preference-learning loops.
+JOB_KINDS = ("sac",)
 
 
 def _cell(value) -> str:
@@ -84,7 +86,7 @@ class RunsTab(_Refreshing):
         self.note = gui.add_markdown(" ")
         with gui.add_folder("Launch a training job"):
             # The main fields of trainer.config.TrainConfig, sent as the job's config.
-            self.kind = gui.add_dropdown("Job kind", options=JOB_KINDS, initial_value="fapl")
+            self.kind = gui.add_dropdown("Job kind", options=JOB_KINDS, initial_value=JOB_KINDS[0])
             self.reward = gui.add_dropdown(
                 "Reward", options=("handcrafted", "entropy"), initial_value="handcrafted"
             )
@@ -130,6 +132,8 @@ class RunsTab(_Refreshing):
             done = st.queries.get("closed", 0)
             total = sum(st.queries.values())
             progress = f"{st.judgements} labels, {done}/{total} pairs done"
+            if j.progress is not None:
+                progress = f"{100 * j.progress:.0f}% · {progress}"
             rows.append(
                 f"| {j.id} | {_cell(j.kind)} | **{j.status}** | {progress} | {_cell(j.worker)} "
                 f"| {_cell(j.message)} |"

@@ -75,6 +75,11 @@ def test_a_worker_runs_a_queued_job_to_done_and_fails_a_bad_one(service, tmp_pat
     assert "trained 6 episodes" in job["message"]
     assert (runs / f"job-{good['id']}" / "checkpoint").is_dir()
     assert (runs / f"job-{good['id']}" / "summary.json").is_file()
+    # the run's evaluation became its learning curves in the service (the operators' plots)
+    points = c.get(f"{V}/runs/{good['id']}/metrics").json()["points"]
+    names = {p["name"] for p in points}
+    assert {"success_rate", "discomfort_frequency", "collision_rate"} <= names, points
+    assert len(points) == len({(p["name"], p["step"]) for p in points})  # each once
 
     proc = worker(s.base_url, token_file, runs, "--once")
     out, _ = proc.communicate(timeout=120)
@@ -84,6 +89,13 @@ def test_a_worker_runs_a_queued_job_to_done_and_fails_a_bad_one(service, tmp_pat
     proc = worker(s.base_url, token_file, runs, "--once")
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 0 and "no job waiting" in out
+
+
+def test_the_ui_offers_the_job_kinds_workers_run():
+    from trainer.worker import KINDS
+    from web.operator import JOB_KINDS
+
+    assert JOB_KINDS == KINDS
 
 
 def test_cancel_stops_the_training_child(service, tmp_path):

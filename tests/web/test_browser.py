@@ -293,7 +293,7 @@ def test_operator_and_admin_views(service, ui, pages, seed_pairs, add_rater, tmp
     page.get_by_role("button", name="Launch").click()
     wait_text(page, "Launched job 1")
     (job,) = admin.list_jobs()
-    assert job.kind == "fapl" and job.config["humans"] == 5 and job.status == "queued"
+    assert job.kind == "sac" and job.config["humans"] == 5 and job.status == "queued"
     admin.report_metrics(job.id, [(s, "success_rate", s / 4) for s in range(4)])
     admin.report_metrics(job.id, [(3, "labels_used", 120.0)])
     wait_text(page, "queued")

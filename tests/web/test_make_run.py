@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import subprocess
@@ -60,6 +61,27 @@ def test_fapl_run_serves_the_ui_and_prints_a_rater_and_an_admin_link(tmp_path, p
         boss.goto(admin)
         boss.wait_for_function("() => document.body.innerText.includes('Admin')", timeout=30_000)
         assert "Signed in as admin (admin)" in boss.inner_text("body")
+
+        # The embedded default runs the jobs operators launch: fapl run's local worker.
+        token = (tmp_path / "runs" / "admin-token").read_text().strip()
+        headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
+        tiny = {"humans": 2, "episodes": 2, "num_envs": 2, "demos": 1, "learning_starts": 0,
+                "buffer_capacity": 2000, "batch_size": 16, "eval_every": 0,
+                "tensorboard": False, "sac": {"hidden_sizes": [16, 16]}}  # fmt: skip
+        body = json.dumps({"kind": "sac", "config": tiny}).encode()
+        request = urllib.request.Request(api + "/api/v1/jobs", body, headers, method="POST")
+        job = json.loads(urllib.request.urlopen(request).read())
+        deadline = time.monotonic() + 180
+        while job["status"] in ("queued", "running"):
+            assert time.monotonic() < deadline, (
+                job,
+                (tmp_path / "runs" / "worker.log").read_text(),
+            )
+            time.sleep(0.5)
+            request = urllib.request.Request(f"{api}/api/v1/jobs/{job['id']}", headers=headers)
+            job = json.loads(urllib.request.urlopen(request).read())
+        assert job["status"] == "done", (job, (tmp_path / "runs" / "worker.log").read_text())
+        assert (tmp_path / "runs" / "jobs" / f"job-{job['id']}" / "summary.json").is_file()
     finally:
         proc.send_signal(signal.SIGINT)  # Ctrl-C
         try:
@@ -68,3 +90,7 @@ def test_fapl_run_serves_the_ui_and_prints_a_rater_and_an_admin_link(tmp_path, p
             proc.kill()
             proc.wait()
     assert proc.returncode in (0, 130), log.read_text()[-2000:]
+    assert "trainer worker started" in log.read_text()
+    # fapl run stopped its worker: no `fapl worker` of this run directory is left behind
+    left = subprocess.run(["pgrep", "-f", f"fapl worker .*{tmp_path}"], capture_output=True)
+    assert left.returncode == 1, left  # 1: nothing matched (2 would be a bad pattern)
