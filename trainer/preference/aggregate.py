@@ -1,0 +1,57 @@
+"""Several judgements of one pair made into one training label.
+
+:func:`aggregate` is the mean preference P(A > B) of a pair's judgements (skips ignored),
+optionally weighted per rater; :func:`gold_reliability` gives such weights from the gold
+pairs: a rater's agreement with the known answers, ``agreement = 1 - |preference - gold|``
+(1 for the right answer, 0.5 for a tie on a clear pair, 0 for the wrong one), smoothed with a
+Beta-like prior of ``prior`` agreements and ``prior`` disagreements (a rater with no gold
+judgement gets 0.5, the weight of a coin). Weights of 0 drop a rater.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+
+from trainer.preference.source import Judgement, Pair
+
+__all__ = ["aggregate", "gold_reliability"]
+
+
+def gold_reliability(
+    judgements: Iterable[Judgement], pairs: Mapping[str, Pair], *, prior: float = 1.0
+) -> dict[str, float]:
+    """rater -> (agreements + prior) / (gold judgements + 2 prior), over gold pairs."""
+    if not prior > 0:
+        raise ValueError(f"prior must be > 0, got {prior!r}")
+    agree: dict[str, float] = {}
+    count: dict[str, int] = {}
+    for j in judgements:
+        agree.setdefault(j.rater, 0.0)
+        count.setdefault(j.rater, 0)
+        pair = pairs.get(j.pair)
+        if pair is None or not pair.is_gold or j.preference is None:
+            continue
+        agree[j.rater] += 1.0 - abs(j.preference - float(pair.gold_preference))
+        count[j.rater] += 1
+    return {r: (agree[r] + prior) / (count[r] + 2 * prior) for r in agree}
+
+
+def aggregate(
+    judgements: Iterable[Judgement], weights: Mapping[str, float] | None = None
+) -> dict[str, float]:
+    """pair key -> (weighted) mean preference of its non-skip judgements, in first-seen order.
+
+    Pairs with only skips (or only zero-weight raters) are left out. ``weights``: rater ->
+    weight >= 0 (raters missing from it weigh 1).
+    """
+    total: dict[str, float] = {}
+    mass: dict[str, float] = {}
+    for j in judgements:
+        if j.preference is None:
+            continue
+        w = 1.0 if weights is None else float(weights.get(j.rater, 1.0))
+        if w < 0:
+            raise ValueError(f"rater {j.rater!r} has a negative weight {w}")
+        total[j.pair] = total.get(j.pair, 0.0) + w * j.preference
+        mass[j.pair] = mass.get(j.pair, 0.0) + w
+    return {k: total[k] / mass[k] for k in total if mass[k] > 0}
