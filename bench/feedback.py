@@ -10,7 +10,8 @@ different generators), scores them with the ground-truth social score
 the first uniform, a deterministic synthetic rater, warm-started Bradley-Terry refits of a
 3-member ensemble) up to the largest milestone. At each milestone it records the Spearman
 correlation of the learnt return with the ground-truth score on the test segments, the
-collision AUC and the accuracy on random test pairs. Both methods of a seed share the pool,
+collision AUC and the accuracy on random test pairs; the env's own Eq. 1 return of the test
+segments is measured the same way as a reference (``env_reward_*``). Both methods of a seed share the pool,
 the test set, the model's initial weights and the generator seeds.
 
 Budgets: ``--budget small`` (the default; 3 seeds, a pool of 8 x 120 segments, 3 x 64
@@ -83,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     from fapl.machine import cpu_info
     from trainer.preference.curve import reward_learning_curve
     from trainer.preference.learn import FitConfig
+    from trainer.preference.metrics import collision_auc, spearman
     from trainer.preference.raters import SyntheticRater
     from trainer.preference.score import segment_scores
     from trainer.preference.segments import rollout_segments
@@ -95,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     load_start = os.getloadavg()[0]
     runs = []
+    baselines = []
     for seed in range(cfg["seeds"]):
         t0 = time.perf_counter()
         pool = rollout_segments(
@@ -117,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
             flush=True,
         )
+        env_rho = spearman(np.array([s.meta.stats.ret for s in test.segments]), test_scores)
+        env_auc = collision_auc(np.array([s.meta.stats.ret for s in test.segments]), test.collided)
+        baselines.append({"seed": seed, "spearman": env_rho, "collision_auc": env_auc})
         for method in methods:
             t1 = time.perf_counter()
             source = SyntheticSource(
@@ -181,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         **{f"spearman_{m}": summary[m]["spearman"]["mean"] for m in methods},
         **{f"collision_auc_{m}": summary[m]["collision_auc"]["mean"] for m in methods},
         "summary": summary,
+        # the env's handcrafted Eq. 1 return of the same test segments, for comparison
+        "env_reward_spearman_mean": float(np.mean([b["spearman"] for b in baselines])),
+        "env_reward_collision_auc_mean": float(np.mean([b["collision_auc"] for b in baselines])),
+        "env_reward": baselines,
         "runs": runs,
         "wall_s": round(time.perf_counter() - started, 1),
         "load_average_at_start": load_start,
