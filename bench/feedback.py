@@ -70,6 +70,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-round", type=int)
     p.add_argument("--humans", type=int, default=5)
     p.add_argument("--methods", default="disagreement,uniform")
+    p.add_argument(
+        "--events",
+        action="store_true",
+        help="append the step events (collision, goal, min distance) to the model's input",
+    )
+    p.add_argument(
+        "--output",
+        choices=("tanh", "linear"),
+        default="tanh",
+        help="the reward model's output (tanh: PEBBLE's, rewards in (-1, 1))",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: share the cores)")
     p.add_argument("--out", help="also write the JSON here")
     args = p.parse_args(argv)
@@ -129,9 +140,9 @@ def main(argv: list[str] | None = None) -> int:
                 scores, [SyntheticRater("oracle")], np.random.default_rng([seed, 3])
             )
             points = reward_learning_curve(
-                pool.features(),
+                pool.features(events=args.events),
                 [s.segment_id for s in pool.segments],
-                test.features(),
+                test.features(events=args.events),
                 test_scores,
                 test.collided,
                 source,
@@ -140,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                 rng=np.random.default_rng([seed, 4]),
                 per_round=cfg["per_round"],
                 hidden=cfg["hidden"],
+                output=args.output,
                 model_seed=seed,
                 fit_config=fit,
             )
@@ -182,7 +194,13 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "feedback (part 1: reward-model quality)",
         "command": "python bench/feedback.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "budget": args.budget,
-        "config": cfg | {"humans": args.humans, "methods": methods, "threads": args.threads},
+        "config": cfg
+        | {
+            "humans": args.humans,
+            "methods": methods,
+            "threads": args.threads,
+            "events": args.events,
+        },
         "spearman_labels": milestones,
         **{f"spearman_{m}": summary[m]["spearman"]["mean"] for m in methods},
         **{f"collision_auc_{m}": summary[m]["collision_auc"]["mean"] for m in methods},

@@ -19,6 +19,7 @@ from trainer.preference.learn import (
     FitConfig,
     RewardLearner,
     bt_loss,
+    event_reward_fn,
     member_returns,
     segment_returns,
 )
@@ -290,6 +291,32 @@ def test_relabel_equals_predicting_row_by_row(small_set):
     )
     buf.relabel(model.as_reward_fn(), batch_size=100)
     np.testing.assert_allclose(buf.rewards, one_by_one, rtol=1e-5, atol=1e-6)
+    # with the events as inputs: the buffer's events give the rows the fit saw
+    ev_model = RewardEnsemble(38, 2, members=3, hidden=32, seed=3)
+    ev_feats = small_set.features(events=True)
+    assert ev_feats.shape == (9, 35, 40)
+    ev_buf = ReplayBuffer(len(rows), 35, 2, name="EB")
+    arrays = [s.arrays() for s in small_set.segments]
+    ev_buf.add(
+        rows[:, :35],
+        rows[:, 35:],
+        rows[:, :35],
+        terminated=False,
+        truncated=False,
+        collision=np.concatenate([a.collision for a in arrays]),
+        goal=np.concatenate([a.goal for a in arrays]),
+        min_distance=np.concatenate([a.min_distance for a in arrays]),
+        source=Source.TEMPORARY,
+        episode=0,
+        step=np.arange(len(rows)),
+    )
+    ev_buf.relabel(event_reward_fn(ev_model), batch_size=100)
+    np.testing.assert_allclose(
+        ev_buf.rewards.reshape(9, 35).astype(np.float64).sum(1),
+        segment_returns(ev_model, ev_feats),
+        rtol=1e-5,
+        atol=1e-5,
+    )
     per_member = segment_returns(model, feats, reduce="none")
     assert per_member.shape == (3, 9)
     np.testing.assert_allclose(per_member.mean(0), got, rtol=1e-6)

@@ -57,6 +57,7 @@ def reward_learning_curve(
     oversample: int = 10,
     members: int = 3,
     hidden: int = 256,
+    output: str = "tanh",
     model_seed: int = 0,
     fit_config: FitConfig | None = None,
     test_pairs: int = 2000,
@@ -72,7 +73,7 @@ def reward_learning_curve(
         raise ValueError(f"milestones must be positive label counts, got {milestones!r}")
     s = len(pool_ids)
     d = pool_features.shape[-1] - 2
-    model = RewardEnsemble(d, 2, members=members, hidden=hidden, seed=model_seed)
+    model = RewardEnsemble(d, 2, members=members, hidden=hidden, output=output, seed=model_seed)
     learner = RewardLearner(model, fit_config)
     tp = np.stack([rng.permutation(len(test_scores))[:2] for _ in range(test_pairs)])
     gt = test_scores[tp[:, 0]] - test_scores[tp[:, 1]]

@@ -47,6 +47,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from trainer.buffers import Events, RewardFn
+from trainer.preference.segments import event_features
 from trainer.reward_model import RewardEnsemble
 
 __all__ = [
@@ -56,6 +58,7 @@ __all__ = [
     "FitConfig",
     "FitReport",
     "RewardLearner",
+    "event_reward_fn",
 ]
 
 
@@ -276,3 +279,18 @@ class RewardLearner:
             val_accuracy=val_acc,
             seconds=time.perf_counter() - started,
         )
+
+
+def event_reward_fn(model: RewardEnsemble, *, precision: str = "fp32") -> RewardFn:
+    """The relabelling reward of a model fitted on ``SegmentSet.features(events=True)``:
+    each buffer row's observation gets the row's events appended
+    (:func:`trainer.preference.segments.event_features`) before the ensemble's mean reward
+    is predicted, so the buffers hold exactly the rewards the fit saw."""
+
+    def reward_fn(
+        obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, events: Events
+    ) -> np.ndarray:
+        ev = event_features(events.collision, events.goal, events.min_distance)
+        return model.predict(np.concatenate([obs, ev], axis=1), actions, precision=precision)
+
+    return reward_fn

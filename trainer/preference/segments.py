@@ -59,6 +59,8 @@ __all__ = [
     "SegmentSet",
     "rollout_segments",
     "cut_windows",
+    "EVENT_FEATURES",
+    "event_features",
 ]
 
 #: The paper's segment length, in steps.
@@ -177,9 +179,26 @@ class SegmentSet:
     def length(self) -> int:
         return int(self.obs.shape[1])
 
-    def features(self) -> np.ndarray:
-        """(S, L, D + 2) float32: observation then action, the reward model's input rows."""
-        return np.concatenate([self.obs, self.actions], axis=-1)
+    def features(self, *, events: bool = False) -> np.ndarray:
+        """(S, L, D + 2) float32: observation then action, the reward model's input rows.
+
+        With ``events`` the step's events the replay buffers also keep are appended to the
+        observation (before the action), :data:`EVENT_FEATURES`: (S, L, D + 3 + 2).
+        """
+        parts = [self.obs]
+        if events:
+            parts.append(self.event_features())
+        parts.append(self.actions)
+        return np.concatenate(parts, axis=-1)
+
+    def event_features(self) -> np.ndarray:
+        """(S, L, 3) float32: collision, goal (0/1) and the closest surface distance to a
+        human clipped to [-0.5, 2] m, per step (:func:`event_features`)."""
+        out = np.empty((len(self), self.length, len(EVENT_FEATURES)), dtype=np.float32)
+        for k, seg in enumerate(self.segments):
+            a = seg.arrays()
+            out[k] = event_features(a.collision, a.goal, a.min_distance)
+        return out
 
     def subset(self, idx: Sequence[int] | np.ndarray) -> SegmentSet:
         idx = np.asarray(idx, dtype=np.int64)
@@ -195,6 +214,19 @@ class SegmentSet:
     def collided(self) -> np.ndarray:
         """(S,) bool: some step of the segment is a collision."""
         return np.array([s.meta.stats.collisions > 0 for s in self.segments], dtype=bool)
+
+
+#: The per-step events :meth:`SegmentSet.features` can append (what ReplayBuffer rows keep).
+EVENT_FEATURES = ("collision", "goal", "min_distance")
+
+
+def event_features(collision: np.ndarray, goal: np.ndarray, min_distance: np.ndarray) -> np.ndarray:
+    """(n, 3) float32 event inputs: collision, goal as 0/1, min_distance clipped to [-0.5, 2] m
+    (inf, no humans, becomes 2)."""
+    d = np.clip(np.nan_to_num(np.asarray(min_distance, dtype=np.float64), posinf=2.0), -0.5, 2.0)
+    return np.stack(
+        [np.asarray(collision, dtype=np.float32), np.asarray(goal, dtype=np.float32), d], axis=-1
+    ).astype(np.float32)
 
 
 def cut_windows(n_steps: int, length: int) -> list[int]:
