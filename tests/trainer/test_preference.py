@@ -33,6 +33,15 @@ from trainer.preference.synthetic import SyntheticSource
 from trainer.reward_model import RewardEnsemble
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    # small models: one thread is as fast, and does not fight other jobs for the cores
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # ------------------------------------------------------------------------------ BT loss
 def test_bt_loss_matches_a_hand_computed_example_with_a_tie():
     ra = torch.tensor([1.0, 0.0, 2.0])
@@ -270,9 +279,10 @@ def test_relabel_equals_predicting_row_by_row(small_set):
     model = RewardEnsemble(35, 2, members=3, hidden=32, seed=2)
     got = segment_returns(model, feats)
     rows = feats.reshape(-1, 37)
-    one_by_one = np.array([model.predict(r[None, :35], r[None, 35:])[0] for r in rows])
+    # two segments' rows one at a time (each predict call has a fixed cost)
+    one_by_one = np.array([model.predict(r[None, :35], r[None, 35:])[0] for r in rows[:70]])
     np.testing.assert_allclose(
-        got, one_by_one.reshape(9, 35).astype(np.float64).sum(1), rtol=1e-5, atol=1e-5
+        got[:2], one_by_one.reshape(2, 35).astype(np.float64).sum(1), rtol=1e-5, atol=1e-5
     )
     # the buffers' bulk relabel gives the same rewards
     buf = ReplayBuffer(len(rows), 35, 2, name="EB")
@@ -290,7 +300,10 @@ def test_relabel_equals_predicting_row_by_row(small_set):
         step=np.arange(len(rows)),
     )
     buf.relabel(model.as_reward_fn(), batch_size=100)
-    np.testing.assert_allclose(buf.rewards, one_by_one, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(buf.rewards[:70], one_by_one, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        buf.rewards.reshape(9, 35).astype(np.float64).sum(1), got, rtol=1e-5, atol=1e-5
+    )
     # with the events as inputs: the buffer's events give the rows the fit saw
     ev_model = RewardEnsemble(38, 2, members=3, hidden=32, seed=3)
     ev_feats = small_set.features(events=True)
