@@ -134,6 +134,23 @@ def test_straight_policy_without_humans_by_hand():
     assert rep.to_json()["episodes"][0]["min_separation"] is None  # JSON has no inf
 
 
+def test_straight_policy_ignores_the_humans():
+    # fapl draws the robot's start and goal first, so case k has the same route with 0 or 5
+    # humans; "straight" drives it at 1 m/s whatever the crowd does: with humans it covers
+    # the same line at the same pace until it reaches the goal or runs into someone
+    alone = evaluate("fapl", "straight", 0, 20, first_case=1000).results
+    crowd = evaluate("fapl", "straight", 5, 20, first_case=1000).results
+    for a, c in zip(alone, crowd, strict=True):
+        assert a.outcome == "success"
+        assert c.jerk == pytest.approx(0.0, abs=1e-6)  # it never swerves or brakes
+        if c.outcome == "success":
+            assert c.steps == a.steps and c.path_length == pytest.approx(a.path_length)
+        else:
+            assert c.outcome == "collision" and c.steps < a.steps
+            assert c.path_length == pytest.approx(0.25 * c.steps)
+    assert {c.outcome for c in crowd} == {"success", "collision"}
+
+
 def test_evaluate_rejects_bad_values():
     with pytest.raises(ValueError, match="scenario"):
         evaluate("moon", "orca", 5, 1)
