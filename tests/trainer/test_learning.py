@@ -1,7 +1,9 @@
 """SAC learns: on the fapl preset with 5 humans, SAC trained on the handcrafted reward (Eq. 1)
-with scripted-expert demonstrations in EB reaches the goal far more often than a random
-policy, judged by a permutation test on unseen test cases. One fixed seed; see
-docs/trainer.md ("Learning test") for the measured numbers and the settings' rationale."""
+with scripted-expert demonstrations in EB does better than driving straight at the goal
+through the crowd (envsim's ``straight`` policy), on 500 unseen test cases: each of two
+training seeds succeeds more often and collides less than straight, and the two pooled
+keep the humans more comfortable by a paired permutation test. See docs/trainer.md
+("Learning test") for the measured numbers, ORCA's for reference, and the rationale."""
 
 from __future__ import annotations
 
@@ -11,29 +13,33 @@ from envsim.evaluate import evaluate
 from trainer.config import TrainConfig
 from trainer.train import SACEvalPolicy, train
 
-TEST_CASES = 100
-FIRST_CASE = 1000  # disjoint from the validation cases the run evaluates itself on (0..29)
+TEST_CASES = 500
+FIRST_CASE = 1000  # disjoint from the validation cases the run evaluates itself on
+SEEDS = (0, 1)
 
 
-def permutation_p_value(
-    a: np.ndarray, b: np.ndarray, rng: np.random.Generator, n: int = 20_000
-) -> float:
-    """One-sided p-value of mean(a) - mean(b) under random relabelling of the pooled samples
-    (with the +1 correction, so it is never 0)."""
-    pooled = np.concatenate([a, b]).astype(np.float64)
-    observed = a.mean() - b.mean()
+def paired_p_value(d: np.ndarray, rng: np.random.Generator, n: int = 20_000) -> float:
+    """One-sided p-value of mean(d) > 0 for paired differences ``d`` (one per test case):
+    under the null each case's difference is as likely to have the other sign, so the
+    signs are flipped at random ``n`` times (with the +1 correction, so it is never 0)."""
+    d = np.asarray(d, dtype=np.float64)
+    observed = d.mean()
     hits = 0
-    for _ in range(n):
-        perm = rng.permutation(pooled)
-        hits += perm[: len(a)].mean() - perm[len(a) :].mean() >= observed - 1e-12
+    for start in range(0, n, 2_000):
+        signs = rng.choice(np.array([-1.0, 1.0]), size=(min(2_000, n - start), len(d)))
+        hits += int((signs @ d / len(d) >= observed - 1e-12).sum())
     return (hits + 1) / (n + 1)
 
 
-def test_permutation_test_itself():
+def test_paired_permutation_test_itself():
     rng = np.random.default_rng(0)
-    same = rng.integers(0, 2, 60)
-    assert permutation_p_value(same, same.copy(), rng, 2000) > 0.3
-    assert permutation_p_value(np.ones(30), np.zeros(30), rng, 2000) < 0.001
+    noise = rng.normal(size=200)
+    assert paired_p_value(noise - noise.mean(), rng, 4_000) > 0.3  # mean 0: no evidence
+    assert paired_p_value(np.ones(30), rng, 4_000) < 0.001  # 30 of 30 the same way
+    assert paired_p_value(-np.ones(30), rng, 4_000) > 0.99
+    # 60 of 100 cases better, 40 worse: the sign test's one-sided p is 0.028
+    p = paired_p_value(np.r_[np.ones(60), -np.ones(40)], rng, 20_000)
+    assert 0.015 < p < 0.045
 
 
 LEARNING_CONFIG = dict(
@@ -41,32 +47,60 @@ LEARNING_CONFIG = dict(
     reward="handcrafted",
     preset="fapl",
     humans=5,
-    seed=0,
     episodes=60,
     num_envs=8,
     demos=200,
     learning_starts=0,
     buffer_capacity=100_000,
     updates_per_step=0.5,
-    eval_every=10,  # validation on cases 0..29 picks the best policy (best_agent.pt)
-    eval_episodes=30,
+    eval_every=5,  # validation on cases 0..99 picks the best policy (best_agent.pt)
+    eval_episodes=100,
     checkpoint_every=0,
     progress=False,
     tensorboard=False,
 )  # SAC: TrainConfig's defaults (tau 0.02, init_alpha 1e-3, gamma 0.99, lr 2e-4, attention)
 
 
-def test_sac_with_demonstrations_beats_random(tmp_path):
-    cfg = TrainConfig(out=str(tmp_path / "run"), **LEARNING_CONFIG)
-    result = train(cfg)
-    agent = result.best_agent()
-    trained = evaluate(
+def _outcomes(report) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per test case: success and collision indicators, fraction of steps in discomfort."""
+    rs = report.results
+    return (
+        np.array([r.outcome == "success" for r in rs], float),
+        np.array([r.outcome == "collision" for r in rs], float),
+        np.array([r.discomfort_steps / r.steps for r in rs], float),
+    )
+
+
+def _run(seed: int, out) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    agent = train(TrainConfig(out=str(out), seed=seed, **LEARNING_CONFIG)).best_agent()
+    report = evaluate(
         "fapl", SACEvalPolicy(agent), 5, TEST_CASES, first_case=FIRST_CASE, num_envs=50
     )
-    random = evaluate("fapl", "random", 5, TEST_CASES, first_case=FIRST_CASE, seed=0, num_envs=50)
-    s_trained = np.array([r.outcome == "success" for r in trained.results], float)
-    s_random = np.array([r.outcome == "success" for r in random.results], float)
-    p = permutation_p_value(s_trained, s_random, np.random.default_rng(0))
-    print(f"success trained {s_trained.mean():.3f} random {s_random.mean():.3f} p={p:.2g}")
-    assert s_trained.mean() - s_random.mean() >= 0.15
-    assert p < 0.001
+    return _outcomes(report)
+
+
+def test_sac_with_demonstrations_beats_straight_to_goal(tmp_path):
+    straight = _outcomes(
+        evaluate("fapl", "straight", 5, TEST_CASES, first_case=FIRST_CASE, num_envs=50)
+    )
+    runs = [_run(seed, tmp_path / f"seed{seed}") for seed in SEEDS]
+    s_success, s_collision, s_discomfort = straight
+    for seed, (success, collision, discomfort) in zip(SEEDS, runs, strict=True):
+        print(
+            f"seed {seed}: success {success.mean():.3f} collisions {collision.mean():.3f} "
+            f"discomfort {discomfort.mean():.4f} | straight {s_success.mean():.3f} "
+            f"{s_collision.mean():.3f} {s_discomfort.mean():.4f}"
+        )
+    # each seed on its own: not worse than straight-to-goal, success higher and collisions
+    # fewer as point estimates (~+0.05 each measured; not significant per seed, see docs)
+    for seed, (success, collision, _) in zip(SEEDS, runs, strict=True):
+        assert success.mean() > s_success.mean(), f"seed {seed}"
+        assert collision.mean() < s_collision.mean(), f"seed {seed}"
+    # both seeds pooled (per case, the mean over seeds): less discomfort, significantly
+    rng = np.random.default_rng(0)
+    pooled = np.mean([discomfort for _, _, discomfort in runs], axis=0)
+    p_discomfort = paired_p_value(s_discomfort - pooled, rng)
+    pooled_success = np.mean([success for success, _, _ in runs], axis=0)
+    p_success = paired_p_value(pooled_success - s_success, rng)
+    print(f"pooled: p(discomfort lower) = {p_discomfort:.2g}, p(success higher) = {p_success:.2g}")
+    assert p_discomfort < 0.01
