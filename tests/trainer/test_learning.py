@@ -56,6 +56,7 @@ LEARNING_CONFIG = dict(
     eval_every=5,  # validation on cases 0..99 picks the best policy (best_agent.pt)
     eval_episodes=100,
     checkpoint_every=0,
+    checkpoint_minutes=0,
     progress=False,
     tensorboard=False,
 )  # SAC: TrainConfig's defaults (tau 0.02, init_alpha 1e-3, gamma 0.99, lr 2e-4, attention)
