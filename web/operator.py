@@ -109,6 +109,8 @@ class RunsTab(_Refreshing):
                     series=({"label": "step"}, {"label": title, "stroke": "#1f77b4"}),
                     title=title,
                     aspect=2.0,
+                    # x is the run's environment step, not a time stamp (uPlot's default)
+                    scales={"x": {"time": False}},
                 )
                 for name, title in CURVES.items()
             }
