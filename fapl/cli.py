@@ -15,13 +15,22 @@ import envsim.cli
 import fapl.run
 import server.cli
 import trainer.cli
+import trainer.preference.rate
 import trainer.worker
 import web.cli
 
 # The modules whose register() adds subcommands, in the order --help lists them: plain
 # imports, so that a renamed or broken module fails here loudly instead of silently losing
 # its commands.
-COMMAND_MODULES = (fapl.run, envsim.cli, trainer.cli, trainer.worker, server.cli, web.cli)
+COMMAND_MODULES = (
+    fapl.run,
+    envsim.cli,
+    trainer.cli,
+    trainer.worker,
+    trainer.preference.rate,
+    server.cli,
+    web.cli,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,6 +28,7 @@ import argparse
 import itertools
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -68,6 +69,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="port of the web UI (8001; any free one when --api-port is 0)",
     )
     p.add_argument("--no-ui", action="store_true", help="serve the API only, without the web UI")
+    p.add_argument(
+        "--synthetic",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also start N synthetic raters (fapl rate) that label pairs as they arrive",
+    )
     p.add_argument(
         "--no-worker",
         action="store_true",
@@ -410,9 +418,21 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
         if args.no_worker
         else LocalWorker(f"http://{args.host}:{api_port}", admin_file, args.dir)
     )
+    raters = None
     try:
         if worker is not None:
             worker.start()
+        if args.synthetic > 0:
+            log_path = args.dir / "raters.log"
+            with open(log_path, "a") as log:
+                raters = subprocess.Popen(
+                    [sys.executable, "-m", "fapl", "rate", "--synthetic", str(args.synthetic),
+                     "--url", f"http://{args.host}:{api_port}", "--token-file", str(admin_file),
+                     "--seed", str(args.seed)],
+                    stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )  # fmt: skip
+            _say(f"{args.synthetic} synthetic raters labelling (log {log_path})")
         _say(f"web UI on {ui.url}")
         _say(f"  rater link: {ui.invite_link(rater)}")
         if admin_file.exists():
@@ -423,6 +443,12 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
         )
         return fapl_main(serve + ["--ui-url", ui.url, "--public-url", ui.public_url])
     finally:
+        if raters is not None and raters.poll() is None:
+            raters.send_signal(signal.SIGINT)  # each rater stops after its current pair
+            try:
+                raters.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                raters.kill()
         if worker is not None:
             worker.stop()
         ui.stop()

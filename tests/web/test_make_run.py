@@ -31,6 +31,8 @@ def test_fapl_run_serves_the_ui_and_prints_a_rater_and_an_admin_link(tmp_path, p
                 "0",
                 "--episodes",
                 "1",
+                "--synthetic",
+                "1",
             ],
             cwd=REPO,
             stdout=out,
@@ -82,6 +84,10 @@ def test_fapl_run_serves_the_ui_and_prints_a_rater_and_an_admin_link(tmp_path, p
             job = json.loads(urllib.request.urlopen(request).read())
         assert job["status"] == "done", (job, (tmp_path / "runs" / "worker.log").read_text())
         assert (tmp_path / "runs" / "jobs" / f"job-{job['id']}" / "summary.json").is_file()
+        # --synthetic 1: a synthetic rater labels the demo pairs through the API meanwhile
+        request = urllib.request.Request(f"{api}/api/v1/judgements", headers=headers)
+        judged = json.loads(urllib.request.urlopen(request).read())["judgements"]
+        assert judged, (tmp_path / "runs" / "raters.log").read_text()
     finally:
         proc.send_signal(signal.SIGINT)  # Ctrl-C
         try:
@@ -92,5 +98,5 @@ def test_fapl_run_serves_the_ui_and_prints_a_rater_and_an_admin_link(tmp_path, p
     assert proc.returncode in (0, 130), log.read_text()[-2000:]
     assert "trainer worker started" in log.read_text()
     # fapl run stopped its worker: no `fapl worker` of this run directory is left behind
-    left = subprocess.run(["pgrep", "-f", f"fapl worker .*{tmp_path}"], capture_output=True)
+    left = subprocess.run(["pgrep", "-f", f"fapl (worker|rate) .*{tmp_path}"], capture_output=True)
     assert left.returncode == 1, left  # 1: nothing matched (2 would be a bad pattern)
