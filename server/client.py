@@ -542,9 +542,13 @@ class ApiClient:
         d = self._json("POST", "/queries", json_body={"queries": list(queries)})
         return [q["id"] for q in d["queries"]]
 
-    def judgements(self, after: int = 0, limit: int = 1000) -> tuple[list[dict], int]:
-        """Judgements with id > ``after`` and the next cursor (the trainer's poll)."""
-        d = self._json("GET", "/judgements", params={"after": after, "limit": limit})
+    def judgements(
+        self, after: int = 0, limit: int = 1000, run_id: int | None = None
+    ) -> tuple[list[dict], int]:
+        """Judgements with id > ``after`` (of ``run_id``'s queries, if given) and the next
+        cursor (the trainer's poll)."""
+        params = {"after": after, "limit": limit, "run_id": run_id}
+        d = self._json("GET", "/judgements", params=params)
         return d["judgements"], d["next_cursor"]
 
     def report_metrics(self, run_id: int, points: Iterable[tuple[int, str, float]]) -> int:
