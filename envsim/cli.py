@@ -51,8 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--policy",
         default="orca",
-        help=f"robot policy: {', '.join(_BUILTIN_POLICIES)} or a registered one "
-        "(default orca: CrowdNav's ORCA robot)",
+        help=f"robot policy: {', '.join(_BUILTIN_POLICIES)}, a registered one, or the path of "
+        "a saved policy (a trained baseline or SAC agent; default orca: CrowdNav's ORCA robot)",
     )
     p.add_argument("--humans", type=_nonneg_int, default=5, help="number of humans (default 5)")
     p.add_argument("--episodes", type=_pos_int, default=500, help="test cases to run (default 500)")
@@ -124,11 +124,22 @@ def _write_json(path: Path, payload: dict) -> None:
 
 def _eval(args: argparse.Namespace) -> int:
     from envsim.evaluate import evaluate
+    from envsim.scenarios import make_config
 
+    policy = args.policy
+    # A path is a saved policy. envsim cannot read the trainer's checkpoints: the command
+    # line that gathers the packages hands the loader in as ``args.load_checkpoint``
+    # (``loader(path, config, seed) -> EvalPolicy``).
+    loader = getattr(args, "load_checkpoint", None)
+    if loader is not None and Path(policy).exists():
+        try:
+            policy = loader(Path(policy), make_config(args.scenario, humans=args.humans), args.seed)
+        except ValueError as exc:
+            return _fail(str(exc))
     try:
         report = evaluate(
             args.scenario,
-            args.policy,
+            policy,
             args.humans,
             args.episodes,
             first_case=args.first_case,

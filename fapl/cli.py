@@ -14,6 +14,7 @@ import sys
 import envsim.cli
 import fapl.run
 import server.cli
+import trainer.baselines.cli
 import trainer.cli
 import trainer.preference.rate
 import trainer.worker
@@ -26,6 +27,7 @@ COMMAND_MODULES = (
     fapl.run,
     envsim.cli,
     trainer.cli,
+    trainer.baselines.cli,
     trainer.worker,
     trainer.preference.rate,
     server.cli,
@@ -45,7 +47,14 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMAND_MODULES:
         module.register(subparsers)
+    # `fapl eval --policy PATH`: envsim knows nothing of the trainer's checkpoints, so the
+    # trainer's loader is handed to its command here (lazy: torch loads only when used).
+    subparsers.choices["eval"].set_defaults(load_checkpoint=_load_checkpoint)
     return parser
+
+
+def _load_checkpoint(path, cfg, seed):
+    return trainer.baselines.cli.load_checkpoint_policy(path, cfg, seed)
 
 
 def main(argv: list[str] | None = None) -> int:
