@@ -152,13 +152,21 @@ def _eval(args: argparse.Namespace) -> int:
     payload = report.to_json()
     _write_json(args.json, payload)
     m = payload["metrics"]
+    ci = payload["intervals"]
+
+    def band(key: str, fmt: str = ".3f") -> str:
+        iv = ci[key]
+        return "" if iv is None else f" [{iv[0]:{fmt}}, {iv[1]:{fmt}}]"
+
     t = m["mean_success_time"]
     line = (
-        f"{args.scenario} {args.policy} N={args.humans}, {m['episodes']} episodes: "
-        f"success {m['success_rate']:.3f}, collision {m['collision_rate']:.3f}, "
-        f"time-out {m['timeout_rate']:.3f}, "
-        f"time {'n/a' if t is None else f'{t:.2f} s'}, "
-        f"discomfort {m['discomfort_frequency']:.3f}"
+        f"{args.scenario} {args.policy} N={args.humans}, {m['episodes']} episodes "
+        f"(95% bootstrap intervals): "
+        f"success {m['success_rate']:.3f}{band('success_rate')}, "
+        f"collision {m['collision_rate']:.3f}{band('collision_rate')}, "
+        f"time-out {m['timeout_rate']:.3f}{band('timeout_rate')}, "
+        f"time {'n/a' if t is None else f'{t:.2f} s'}{band('mean_success_time', '.2f')}, "
+        f"discomfort {m['discomfort_frequency']:.3f}{band('discomfort_frequency')}"
     )
     where = "" if str(args.json) == "-" else f" -> {args.json}"
     print(line + where, file=sys.stderr if str(args.json) == "-" else sys.stdout)

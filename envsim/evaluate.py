@@ -41,7 +41,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from envsim.metrics import EpisodeResult, episode_result, summarize
+from envsim.metrics import EpisodeResult, bootstrap_intervals, episode_result, summarize
 from envsim.scenarios import CrowdNavConfig, FaplConfig, make_config
 from envsim.state import FullState
 
@@ -165,11 +165,19 @@ class EvalReport:
         m["mean_return"] = math.fsum(e["return"] for e in self.extras) / len(self.extras)
         return m
 
+    @property
+    def intervals(self) -> dict[str, list[float] | None]:
+        """95% percentile-bootstrap intervals of the main metrics
+        (:func:`envsim.metrics.bootstrap_intervals`, reproducible)."""
+        return bootstrap_intervals(self.results)
+
     def to_json(self) -> dict[str, Any]:
-        """``{"settings", "metrics", "episodes": [one record per episode, case order]}``."""
+        """``{"settings", "metrics", "intervals": {metric: [lo, hi] | null}, "episodes":
+        [one record per episode, case order]}``."""
         return {
             "settings": self.settings,
             "metrics": self.metrics,
+            "intervals": self.intervals,
             "episodes": [r.to_json() | e for r, e in zip(self.results, self.extras, strict=True)],
         }
 

@@ -33,6 +33,11 @@ Definitions (lengths in m, times in s):
   the velocity it executed during step t, so this is the mean change of acceleration per
   step. Undefined (``nan`` here, ``null`` in JSON) for episodes of fewer than 3 steps.
 
+Uncertainty (:func:`bootstrap_intervals`): a percentile bootstrap over episodes -- resample
+the test set's episodes with replacement (2000 times, a fixed generator, so the intervals
+are reproducible), recompute each aggregate above on every resample (the pooled discomfort
+frequency as a ratio of resampled sums), and report the 2.5th and 97.5th percentiles.
+
 Time and path length are averaged over successful episodes only (an episode cut short by a
 collision is not a shorter route); jerk over all episodes where it is defined.
 """
@@ -57,6 +62,7 @@ __all__ = [
     "mean_success_time",
     "discomfort_frequency",
     "summarize",
+    "bootstrap_intervals",
 ]
 
 #: The paper's discomfort margin (m, surface to surface), after Rios-Martinez et al. 2015.
@@ -282,3 +288,69 @@ def summarize(results: Iterable[EpisodeResult]) -> dict[str, Any]:
         "path_length_mean": _mean([r.path_length for r in successes]),
         "jerk_mean": _mean(jerks),
     }
+
+
+#: the aggregates :func:`bootstrap_intervals` gives intervals for
+INTERVAL_METRICS = (
+    "success_rate",
+    "collision_rate",
+    "timeout_rate",
+    "mean_success_time",
+    "discomfort_frequency",
+    "min_separation_mean",
+    "path_length_mean",
+    "jerk_mean",
+)
+
+
+def bootstrap_intervals(
+    results: Iterable[EpisodeResult],
+    *,
+    level: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> dict[str, list[float] | None]:
+    """Percentile-bootstrap intervals ``[lo, hi]`` of the :data:`INTERVAL_METRICS` (module
+    docstring); ``None`` where the aggregate is undefined on every resample. Deterministic:
+    the resamples come from ``numpy.random.default_rng(seed)``."""
+    rs = _results(results)
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    resamples = _check_int("resamples", resamples, 1)
+    n = len(rs)
+    idx = np.random.default_rng(seed).integers(0, n, size=(resamples, n))
+    outcome = np.array([r.outcome for r in rs])
+    succ = (outcome == "success").astype(np.float64)
+    time = np.array([r.time for r in rs])
+    steps = np.array([r.steps for r in rs], dtype=np.float64)
+    disc = np.array([r.discomfort_steps for r in rs], dtype=np.float64)
+    sep = np.array([r.min_separation for r in rs])
+    path = np.array([r.path_length for r in rs])
+    jrk = np.array([r.jerk for r in rs])
+
+    def ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+        top, bottom = num[idx].sum(1), den[idx].sum(1)
+        return np.divide(top, bottom, out=np.full(resamples, np.nan), where=bottom > 0)
+
+    sep_ok = np.isfinite(sep).astype(np.float64)
+    jerk_ok = (~np.isnan(jrk)).astype(np.float64)
+    stats = {
+        "success_rate": succ[idx].mean(1),
+        "collision_rate": (outcome == "collision").astype(np.float64)[idx].mean(1),
+        "timeout_rate": (outcome == "timeout").astype(np.float64)[idx].mean(1),
+        "mean_success_time": ratio(time * succ, succ),
+        "discomfort_frequency": ratio(disc, steps),
+        "min_separation_mean": ratio(np.where(sep_ok > 0, sep, 0.0), sep_ok),
+        "path_length_mean": ratio(path * succ, succ),
+        "jerk_mean": ratio(np.where(jerk_ok > 0, jrk, 0.0), jerk_ok),
+    }
+    tail = 100 * (1 - level) / 2
+    out: dict[str, list[float] | None] = {}
+    for name, values in stats.items():
+        ok = values[~np.isnan(values)]
+        out[name] = (
+            None
+            if ok.size == 0
+            else [float(np.percentile(ok, tail)), float(np.percentile(ok, 100 - tail))]
+        )
+    return out

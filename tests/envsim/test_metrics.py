@@ -226,3 +226,46 @@ def test_discomfort_frequency_is_pooled_and_bounded(eps):
     f = discomfort_frequency(rs)
     assert 0.0 <= f <= 1.0
     assert f == pytest.approx(sum(int(f_ * n) for n, f_ in eps) / sum(n for n, _ in eps))
+
+
+def test_bootstrap_intervals_contain_the_estimate_and_shrink_with_more_episodes():
+    from envsim.metrics import INTERVAL_METRICS, bootstrap_intervals
+
+    rng = np.random.default_rng(0)
+
+    def sample(n):
+        out = []
+        for k in range(n):
+            o = ["success", "collision", "timeout"][rng.choice(3, p=[0.7, 0.2, 0.1])]
+            steps = int(rng.integers(20, 120))
+            out.append(
+                EpisodeResult(
+                    k,
+                    o,
+                    steps * 0.25,
+                    steps,
+                    int(rng.integers(0, steps // 4)),
+                    float(rng.normal(0.3, 0.1)),
+                    float(rng.uniform(15, 25)),
+                    float(rng.uniform(0, 5)),
+                )  # fmt: skip
+            )
+        return out
+
+    small, large = sample(50), sample(800)
+    for rs in (small, large):
+        m, ci = summarize(rs), bootstrap_intervals(rs)
+        assert set(ci) == set(INTERVAL_METRICS)
+        for key, (lo, hi) in ci.items():
+            assert lo <= m[key] <= hi, key
+        assert bootstrap_intervals(rs) == ci  # reproducible
+    a, b = bootstrap_intervals(small), bootstrap_intervals(large)
+    for key in INTERVAL_METRICS:
+        assert b[key][1] - b[key][0] < a[key][1] - a[key][0], key
+    # a binomial rate: the interval is about +-1.96 sqrt(p (1 - p) / n)
+    p = summarize(large)["success_rate"]
+    half = (b["success_rate"][1] - b["success_rate"][0]) / 2
+    assert abs(half - 1.96 * (p * (1 - p) / 800) ** 0.5) < 0.01
+    # no success: no interval for the time to goal
+    none = [r for r in small if r.outcome != "success"]
+    assert bootstrap_intervals(none)["mean_success_time"] is None
