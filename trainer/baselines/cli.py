@@ -61,7 +61,19 @@ def _train(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"fapl: error: {exc}", file=sys.stderr)
         return 2
-    _, summary = train_baseline(cfg, args.out)
+    seen: list[str] = []
+
+    def log(episode: int, outcome: str) -> None:
+        seen.append(outcome)
+        if episode % 100 == 0:
+            last = seen[-100:]
+            rate = sum(o == "success" for o in last) / len(last)
+            print(
+                f"RL episode {episode}: success {rate:.2f} over the last {len(last)}",
+                file=sys.stderr,
+            )
+
+    _, summary = train_baseline(cfg, args.out, log=log)
     outcomes = summary["rl_outcomes"]
     (args.out / f"{args.model}-summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     tail = outcomes[-100:]
