@@ -3,7 +3,8 @@
 :class:`ValuePolicy` implements :class:`envsim.evaluate.EvalPolicy` (``start(slot, case)``
 and ``__call__(obs, state) -> (B, 2)``): for every world it evaluates the 81 actions with
 :class:`trainer.baselines.lookahead.Lookahead` (the humans' next states once per step,
-batched) and takes ``argmax_a r(s, a) + gamma_bar * V(s'_a)`` (no bootstrap where the step
+batched; or, with ``query_env=False``, its own constant-velocity prediction of the
+humans it observes, with the fixed radius) and takes ``argmax_a r(s, a) + gamma_bar * V(s'_a)`` (no bootstrap where the step
 ends the episode), with CrowdNav's per-step discount ``gamma_bar = gamma ** (dt * v_pref)``.
 With ``epsilon > 0`` it explores like CrowdNav: a uniformly random action of the 81 with
 probability epsilon (its own generator, seeded). It keeps, per world, the last observed
@@ -25,9 +26,9 @@ import torch
 
 from envsim.scenarios import CrowdNavConfig, FaplConfig
 from envsim.state import FullState
-from trainer.baselines.lookahead import Lookahead
+from trainer.baselines.lookahead import Lookahead, Prediction
 from trainer.baselines.networks import make
-from trainer.baselines.observe import human_state, robot_state
+from trainer.baselines.observe import HUMAN_RADIUS, human_state, robot_state
 
 __all__ = ["ValuePolicy", "save", "load", "CHECKPOINT_KIND"]
 
@@ -45,8 +46,10 @@ class ValuePolicy:
         gamma: float = 0.9,
         epsilon: float = 0.0,
         seed: int = 0,
+        query_env: bool = True,
     ) -> None:
         self.net = net
+        self.query_env = bool(query_env)
         self.cfg = cfg
         self.gamma = float(gamma)
         self.epsilon = float(epsilon)
@@ -89,7 +92,18 @@ class ValuePolicy:
         self, obs: dict[str, np.ndarray], state: FullState
     ) -> tuple[np.ndarray, np.ndarray]:
         """(actions (B, K, 2), their look-ahead values (B, K))."""
-        look = self.lookahead(state)
+        prediction = None
+        if not self.query_env:
+            _, hs, seen = self.observed(obs)
+            h = np.asarray(obs["humans"], dtype=np.float64)
+            prediction = Prediction(
+                position=h[..., :2],
+                velocity=hs[..., 2:4].astype(np.float64),
+                heading=np.arctan2(h[..., 3], h[..., 2]),
+                radius=np.full(seen.shape, HUMAN_RADIUS),
+                present=seen,
+            )
+        look = self.lookahead(state, humans=prediction)
         b, k = look.reward.shape
         n = look.mask.shape[-1]
         cur_h = np.asarray(obs["humans"], dtype=np.float32)[:, None]
@@ -117,14 +131,20 @@ class ValuePolicy:
 
 
 def save(
-    path: str | Path, name: str, net: torch.nn.Module, gamma: float, extra: dict | None = None
-):
+    path: str | Path,
+    name: str,
+    net: torch.nn.Module,
+    gamma: float,
+    extra: dict | None = None,
+    query_env: bool = True,
+) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "kind": CHECKPOINT_KIND,
         "model": name,
         "gamma": float(gamma),
+        "query_env": bool(query_env),
         "state_dict": net.state_dict(),
         "extra": extra or {},
     }
@@ -143,7 +163,14 @@ def load_network(path: str | Path) -> tuple[str, torch.nn.Module, dict[str, Any]
     return saved["model"], net, saved
 
 
-def load(path: str | Path, cfg: FaplConfig | CrowdNavConfig, seed: int = 0) -> ValuePolicy:
-    """The greedy :class:`ValuePolicy` of a saved baseline, for scenario config ``cfg``."""
+def load(
+    path: str | Path,
+    cfg: FaplConfig | CrowdNavConfig,
+    seed: int = 0,
+    query_env: bool | None = None,
+) -> ValuePolicy:
+    """The greedy :class:`ValuePolicy` of a saved baseline, for scenario config ``cfg``
+    (``query_env``: None = as it was trained)."""
     _, net, saved = load_network(path)
-    return ValuePolicy(net, cfg, gamma=saved["gamma"], seed=seed)
+    q = saved.get("query_env", True) if query_env is None else query_env
+    return ValuePolicy(net, cfg, gamma=saved["gamma"], seed=seed, query_env=q)

@@ -43,6 +43,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=("fapl", "crowdnav"), default="fapl")
     for name, typ, text in _FIELDS:
         p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ, help=text)
+    p.add_argument(
+        "--no-query-env",
+        dest="query_env",
+        action="store_false",
+        help="look ahead with the robot's own constant-velocity prediction of the humans it "
+        "sees (default: query the simulator, CrowdNav's query_env)",
+    )
     p.add_argument("--torch-threads", type=int, default=1, help="torch threads (1)")
     p.set_defaults(handler=_train)
 
@@ -57,7 +64,7 @@ def _train(args: argparse.Namespace) -> int:
         n: getattr(args, n) for n, _, _ in _FIELDS if getattr(args, n) is not None
     }
     try:
-        cfg = BaselineConfig(model=args.model, preset=args.preset, **kw)
+        cfg = BaselineConfig(model=args.model, preset=args.preset, query_env=args.query_env, **kw)
     except ValueError as exc:
         print(f"fapl: error: {exc}", file=sys.stderr)
         return 2

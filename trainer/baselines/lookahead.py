@@ -58,7 +58,7 @@ from envsim.world import (
     World,
 )
 
-__all__ = ["SPEEDS", "HEADINGS", "action_space", "Lookahead", "LookaheadResult"]
+__all__ = ["SPEEDS", "HEADINGS", "action_space", "Lookahead", "LookaheadResult", "Prediction"]
 
 SPEEDS = 5
 HEADINGS = 16
@@ -113,6 +113,7 @@ def _robot_step(
     h_new_pos,  # (B, N, 2) after the step (action-independent)
     h_new_vel,  # (B, N, 2)
     h_new_head,  # (B, N)
+    present,  # (B, N) bool: humans the look-ahead knows of
     prm,  # dt, time_limit, danger, success, collision, factor, cos_half_fov, still
     crowdnav,
     clip,
@@ -141,6 +142,8 @@ def _robot_step(
                 ay = ay * (vmax / speed)
             dmin = np.inf
             for i in range(n):
+                if not present[b, i]:
+                    continue
                 px = h_pos[b, i, 0] - rpx
                 py = h_pos[b, i, 1] - rpy
                 if crowdnav:
@@ -206,13 +209,27 @@ def _robot_step(
             for i in range(n):
                 hx = h_new_pos[b, i, 0]
                 hy = h_new_pos[b, i, 1]
-                vis = full_fov or in_fov(hx - nx, hy - ny, ch, sh, prm[6])
+                vis = present[b, i] and (full_fov or in_fov(hx - nx, hy - ny, ch, sh, prm[6]))
                 mask[b, k, i] = 1 if vis else 0
                 if vis:
                     obs_h[b, k, i, 0] = hx
                     obs_h[b, k, i, 1] = hy
                     obs_h[b, k, i, 2] = math.cos(h_new_head[b, i])
                     obs_h[b, k, i, 3] = math.sin(h_new_head[b, i])
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The robot's own knowledge of the humans (non-privileged look-ahead): ``position``,
+    ``velocity`` (B, N, 2) now, ``heading``, ``radius`` (B, N), ``present`` (B, N) bool.
+    Each known human is propagated at constant velocity for one step; unknown ones are
+    ignored by the reward and stay unobserved."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    heading: np.ndarray
+    radius: np.ndarray
+    present: np.ndarray
 
 
 class Lookahead:
@@ -266,8 +283,18 @@ class Lookahead:
             w.H[..., HHEAD].copy(),
         )
 
-    def __call__(self, state: FullState, actions: np.ndarray | None = None) -> LookaheadResult:
-        """Evaluate ``actions`` (B, K, 2) m/s (default: the 81 actions) from batched ``state``."""
+    def __call__(
+        self,
+        state: FullState,
+        actions: np.ndarray | None = None,
+        humans: Prediction | None = None,
+    ) -> LookaheadResult:
+        """Evaluate ``actions`` (B, K, 2) m/s (default: the 81 actions) from batched ``state``.
+
+        ``humans``: None (query the simulator, every human with its true state: CrowdNav's
+        ``query_env``), or the robot's own :class:`Prediction` of the humans it knows of
+        (CrowdNav's ``propagate``); the robot's part always comes from ``state``.
+        """
         if not state.batched:
             raise ValueError("Lookahead needs a batched FullState")
         r = state.robot
@@ -276,13 +303,20 @@ class Lookahead:
         actions = np.ascontiguousarray(actions, dtype=np.float64)
         nb, nk = actions.shape[:2]
         n = len(state.humans)
-        new_pos, new_vel, new_head = self.humans_next(state)
+        h = state.humans
+        if humans is None:
+            new_pos, new_vel, new_head = self.humans_next(state)
+            now_pos, now_vel, radius = h.position, h.velocity, h.radius
+            present = np.ones((nb, n), dtype=np.bool_)
+        else:
+            now_pos, now_vel, radius = humans.position, humans.velocity, humans.radius
+            new_pos = now_pos + now_vel * self.cfg.time_step
+            new_vel, new_head, present = now_vel, humans.heading, humans.present
         reward = np.zeros((nb, nk))
         outcome = np.zeros((nb, nk), dtype=np.int8)
         obs_r = np.zeros((nb, nk, 10), dtype=np.float32)
         obs_h = np.zeros((nb, nk, n, 4), dtype=np.float32)
         mask = np.zeros((nb, nk, n), dtype=np.int8)
-        h = state.humans
         _robot_step(
             actions,
             r.position,
@@ -291,12 +325,13 @@ class Lookahead:
             r.v_pref,
             r.v_min,
             np.asarray(state.time, dtype=np.float64),
-            h.position,
-            h.velocity,
-            h.radius,
-            new_pos,
-            new_vel,
-            new_head,
+            np.ascontiguousarray(now_pos, dtype=np.float64),
+            np.ascontiguousarray(now_vel, dtype=np.float64),
+            np.ascontiguousarray(radius, dtype=np.float64),
+            np.ascontiguousarray(new_pos, dtype=np.float64),
+            np.ascontiguousarray(new_vel, dtype=np.float64),
+            np.ascontiguousarray(new_head, dtype=np.float64),
+            np.ascontiguousarray(present, dtype=np.bool_),
             self._prm,
             self.crowdnav,
             bool(self.cfg.clip_action),

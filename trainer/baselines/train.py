@@ -68,12 +68,17 @@ class BaselineConfig:
     epsilon_decay: int = 4000
     target_update_interval: int = 50
     num_envs: int = 4
+    query_env: bool = True
+    """Look-ahead by querying the simulator (CrowdNav's query_env); False: the robot's own
+    constant-velocity prediction of the humans it observes."""
 
     def __post_init__(self) -> None:
         if self.model not in NETWORKS:
             raise ValueError(f"model must be one of {sorted(NETWORKS)}, got {self.model!r}")
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.type == "bool" and not isinstance(v, bool):
+                raise ValueError(f"BaselineConfig.{f.name} must be a bool, got {v!r}")
             if f.type in ("int", "float") and (
                 isinstance(v, bool) or not isinstance(v, int | float)
             ):
@@ -269,7 +274,14 @@ def train_baseline(
     summary["rl_outcomes"] = outcomes
     summary["wall_time_s"] = time.monotonic() - t0
     if out is not None:
-        save(Path(out) / f"{cfg.model}.pt", cfg.model, net, cfg.gamma, {"config": cfg.to_dict()})
+        save(
+            Path(out) / f"{cfg.model}.pt",
+            cfg.model,
+            net,
+            cfg.gamma,
+            {"config": cfg.to_dict()},
+            query_env=cfg.query_env,
+        )
     return net, summary
 
 
@@ -279,7 +291,7 @@ def _rl(net, memory: Memory, cfg: BaselineConfig, rng, log) -> list[str]:
     env_cfg = venv.config
     gbar = cfg.gamma ** (env_cfg.time_step * env_cfg.robot_v_max)
     target = copy.deepcopy(net)
-    policy = ValuePolicy(net, env_cfg, gamma=cfg.gamma, seed=cfg.seed + 1)
+    policy = ValuePolicy(net, env_cfg, gamma=cfg.gamma, seed=cfg.seed + 1, query_env=cfg.query_env)
     opt = torch.optim.SGD(net.parameters(), lr=cfg.rl_lr, momentum=0.9)
     traj: list[list] = [[] for _ in range(b)]
     outcomes: list[str] = []

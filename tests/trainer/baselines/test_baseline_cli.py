@@ -16,10 +16,12 @@ def test_train_then_eval_a_baseline_checkpoint(tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(
         ["baseline", "rgl", "--out", str(out), "--il-episodes", "8", "--il-epochs", "2"]
-        + ["--rl-episodes", "2", "--train-batches", "2", "--num-envs", "2"]
+        + ["--rl-episodes", "2", "--train-batches", "2", "--num-envs", "2", "--no-query-env"]
     )
     assert rc == 0
     assert (out / "rgl.pt").is_file()
+    saved = torch.load(out / "rgl.pt", weights_only=False)
+    assert saved["model"] == "rgl" and saved["query_env"] is False
     summary = json.loads((out / "rgl-summary.json").read_text())
     assert len(summary["rl_outcomes"]) == 2
     report = tmp_path / "eval.json"

@@ -51,3 +51,52 @@ def test_lookahead_equals_brute_force_resimulation(preset, humans):
         obs, *_ = venv.step(res.actions[np.arange(2), rng.integers(0, 81, 2)])
     assert checked > 500
     assert len(outcomes) >= 1
+
+
+def test_prediction_mode_equals_the_query_when_fed_the_truth():
+    from trainer.baselines.lookahead import Prediction
+
+    venv = CrowdVectorEnv(3, preset="fapl", humans=6, seed=11)
+    venv.reset()
+    look = Lookahead(venv.config)
+    for _ in range(10):
+        state = venv.full_state()
+        queried = look(state)
+        pos, vel, head = look.humans_next(state)
+        truth = Prediction(
+            position=pos - vel * venv.config.time_step,  # so that one step lands on pos
+            velocity=vel,
+            heading=head,
+            radius=state.humans.radius,
+            present=np.ones((3, 6), dtype=bool),
+        )
+        fed = look(state, humans=truth)
+        np.testing.assert_allclose(fed.reward, queried.reward, atol=1e-9)
+        assert np.array_equal(fed.outcome, queried.outcome)
+        assert np.array_equal(fed.mask, queried.mask)
+        np.testing.assert_allclose(fed.obs_humans, queried.obs_humans, atol=1e-5)
+        venv.step(queried.actions[:, 0])
+
+
+def test_without_query_the_policy_ignores_humans_it_does_not_see():
+    import torch
+
+    from trainer.baselines.agent import ValuePolicy
+    from trainer.baselines.networks import make
+
+    torch.manual_seed(0)
+    venv = CrowdVectorEnv(4, preset="fapl", humans=8, seed=2)
+    obs, _ = venv.reset()
+    policy = ValuePolicy(make("sarl"), venv.config, query_env=False)
+    hidden_seen = False
+    for _ in range(6):
+        state = venv.full_state()
+        _, q = policy.action_values(obs, state)
+        hidden = ~state.humans.visible
+        hidden_seen |= bool(hidden.any())
+        state.humans.position[hidden] += 100.0  # move every unseen human far away
+        state.humans.radius[hidden] = 0.01
+        _, q2 = policy.action_values(obs, state)
+        np.testing.assert_array_equal(q, q2)
+        obs, *_ = venv.step(policy(obs, venv.full_state()))
+    assert hidden_seen
