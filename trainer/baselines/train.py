@@ -42,7 +42,15 @@ from trainer.baselines.agent import ValuePolicy, save
 from trainer.baselines.networks import NETWORKS, make
 from trainer.baselines.observe import human_state, robot_state
 
-__all__ = ["BaselineConfig", "Memory", "collect_il", "il_train", "value_error", "train_baseline"]
+__all__ = [
+    "BaselineConfig",
+    "Memory",
+    "collect_il",
+    "il_train",
+    "value_error",
+    "train_baseline",
+    "learning_curve",
+]
 
 
 @dataclass(frozen=True)
@@ -270,8 +278,11 @@ def train_baseline(
         memory.push(data["robot"], data["humans"], data["mask"], data["value"])
         summary["il_samples"] = int(len(data["value"]))
         summary["il_losses"] = il_train(net, memory, cfg, rng) if memory.size else []
-    outcomes = _rl(net, memory, cfg, rng, log) if cfg.rl_episodes else []
-    summary["rl_outcomes"] = outcomes
+    episodes = _rl(net, memory, cfg, rng, log) if cfg.rl_episodes else []
+    summary["rl_outcomes"] = [e[0] for e in episodes]
+    summary["rl_steps"] = [e[1] for e in episodes]
+    summary["rl_discomfort_steps"] = [e[2] for e in episodes]
+    summary["learning_curve"] = learning_curve(episodes)
     summary["wall_time_s"] = time.monotonic() - t0
     if out is not None:
         save(
@@ -295,6 +306,8 @@ def _rl(net, memory: Memory, cfg: BaselineConfig, rng, log) -> list[str]:
     opt = torch.optim.SGD(net.parameters(), lr=cfg.rl_lr, momentum=0.9)
     traj: list[list] = [[] for _ in range(b)]
     outcomes: list[str] = []
+    episodes: list[tuple[str, int, int]] = []
+    discomfort = np.zeros(b, dtype=np.int64)
 
     def epsilon(ep: int) -> float:
         if ep < cfg.epsilon_decay:
@@ -315,10 +328,15 @@ def _rl(net, memory: Memory, cfg: BaselineConfig, rng, log) -> list[str]:
             policy.reset(pending)  # these worlds started a new episode in this step
             for i in np.flatnonzero(~pending):
                 traj[i].append((rs[i], hs[i], ms[i], rew[i]))
-                if not (term[i] or trunc[i]) or len(outcomes) >= cfg.rl_episodes:
+                discomfort[i] += bool(info["discomfort"][i])
+                if not (term[i] or trunc[i]):
+                    continue
+                steps, traj[i] = traj[i], []
+                disc, discomfort[i] = int(discomfort[i]), 0
+                if len(outcomes) >= cfg.rl_episodes:
                     continue
                 outcomes.append(str(info["outcome"][i]))
-                steps, traj[i] = traj[i], []
+                episodes.append((outcomes[-1], len(steps), disc))
                 if not trunc[i]:
                     r = np.stack([s[0] for s in steps])
                     h = np.stack([s[1] for s in steps])
@@ -343,4 +361,25 @@ def _rl(net, memory: Memory, cfg: BaselineConfig, rng, log) -> list[str]:
                     log(ep, outcomes[-1])
     finally:
         venv.close()
-    return outcomes
+    return episodes
+
+
+def learning_curve(
+    episodes: list[tuple[str, int, int]], window: int = 500
+) -> list[dict[str, float]]:
+    """The paper's Fig. 4 quantities over consecutive windows of ``window`` RL episodes
+    (the last window may be shorter): success rate and pooled discomfort frequency
+    (discomfort steps / steps). ``episodes``: (outcome, steps, discomfort steps) each."""
+    out = []
+    for start in range(0, len(episodes), window):
+        part = episodes[start : start + window]
+        steps = sum(e[1] for e in part)
+        out.append(
+            {
+                "episode": start + len(part),
+                "episodes": len(part),
+                "success_rate": sum(e[0] == "success" for e in part) / len(part),
+                "discomfort_frequency": sum(e[2] for e in part) / steps if steps else 0.0,
+            }
+        )
+    return out

@@ -58,6 +58,16 @@ def test_imitation_lowers_held_out_value_error(demos, name):
     assert after < baseline
 
 
+def test_learning_curve_windows():
+    from trainer.baselines.train import learning_curve
+
+    eps = [("success", 10, 1)] * 3 + [("collision", 5, 5)] * 2 + [("timeout", 20, 0)]
+    c = learning_curve(eps, window=4)
+    assert [w["episode"] for w in c] == [4, 6] and [w["episodes"] for w in c] == [4, 2]
+    assert c[0]["success_rate"] == 0.75 and c[0]["discomfort_frequency"] == 8 / 35
+    assert c[1]["success_rate"] == 0.0 and c[1]["discomfort_frequency"] == 5 / 25
+
+
 def test_tiny_train_save_load_eval_end_to_end(tmp_path):
     cfg = BaselineConfig(
         model="sarl",
@@ -71,6 +81,13 @@ def test_tiny_train_save_load_eval_end_to_end(tmp_path):
     )
     net, summary = train_baseline(cfg, tmp_path)
     assert len(summary["rl_outcomes"]) == 6
+    pairs = zip(summary["rl_discomfort_steps"], summary["rl_steps"], strict=True)
+    assert all(0 <= d <= n for d, n in pairs)
+    (curve,) = summary["learning_curve"]  # one (short) window
+    assert curve["episodes"] == 6
+    assert curve["success_rate"] == summary["rl_outcomes"].count("success") / 6
+    disc = sum(summary["rl_discomfort_steps"]) / sum(summary["rl_steps"])
+    assert curve["discomfort_frequency"] == disc
     assert summary["il_losses"][-1] < summary["il_losses"][0]
     path = tmp_path / "sarl.pt"
     policy = load(path, make_config("fapl", humans=5))
