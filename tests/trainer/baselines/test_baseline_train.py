@@ -99,3 +99,16 @@ def test_tiny_train_save_load_eval_end_to_end(tmp_path):
     again, _ = train_baseline(cfg)
     for a, b in zip(net.state_dict().values(), again.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_evaluation_does_not_depend_on_how_many_worlds_run_together():
+    torch.manual_seed(3)
+    net = make("rgl")
+    from trainer.baselines.agent import ValuePolicy
+
+    cfg = make_config("fapl", humans=4)
+    runs = [
+        evaluate("fapl", ValuePolicy(net, cfg), 4, 6, num_envs=k).to_json()["episodes"]
+        for k in (6, 4)
+    ]
+    assert runs[0] == runs[1]
