@@ -103,7 +103,12 @@ def load_checkpoint_policy(path: Path, cfg: Any, seed: int = 0) -> Any:
 
     p = Path(path)
     if p.is_file():
-        saved = torch.load(p, map_location="cpu", weights_only=False)
+        try:
+            saved = torch.load(p, map_location="cpu", weights_only=False)
+        except Exception as exc:  # not a torch file at all
+            raise ValueError(
+                f"{path} is not a saved policy ({type(exc).__name__}: {exc})"
+            ) from None
         if isinstance(saved, dict) and saved.get("kind") == CHECKPOINT_KIND:
             return load(p, cfg, seed)
     from trainer.train import SACEvalPolicy, load_agent

@@ -52,5 +52,9 @@ def test_eval_loads_a_sac_agent_and_names_still_work(tmp_path):
     junk = tmp_path / "junk.pt"
     torch.save({"hello": 1}, junk)
     assert main(["eval", "--policy", str(junk), "--episodes", "1", "--json", "-"]) == 2
+    text = tmp_path / "notes.txt"
+    text.write_text("not a checkpoint\n")
+    assert main(["eval", "--policy", str(text), "--episodes", "1", "--json", "-"]) == 2
+    assert main(["eval", "--policy", str(tmp_path), "--episodes", "1", "--json", "-"]) == 2
     rc = main(["eval", "--policy", "straight", "--episodes", "1", "--json", str(report)])
     assert rc == 0
