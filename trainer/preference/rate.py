@@ -229,14 +229,14 @@ def _handle(args: argparse.Namespace) -> int:
     ctx = multiprocessing.get_context("spawn")
     results = ctx.Queue()
     procs = [ctx.Process(target=_child, args=(c, results), name=c.name) for c in configs]
-    for proc in procs:
-        proc.start()
 
     def interrupted(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, interrupted)
-    try:
+    try:  # a Ctrl-C while the raters start must stop those already started too
+        for proc in procs:
+            proc.start()
         for proc in procs:
             proc.join()
         stopped = False
