@@ -246,6 +246,8 @@ def _handle(args: argparse.Namespace) -> int:
             if proc.is_alive() and proc.pid is not None:
                 os.kill(proc.pid, signal.SIGINT)
         for proc in procs:
+            if proc.pid is None:  # never started
+                continue
             proc.join(timeout=10)
             if proc.is_alive():
                 proc.terminate()
