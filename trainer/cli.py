@@ -1,6 +1,9 @@
-"""``fapl train``: train SAC with the handcrafted (Eq. 1) or the state-entropy reward.
+"""``fapl train``: train SAC with the handcrafted (Eq. 1), the state-entropy or a learnt reward.
 
 Examples::
+
+    fapl train --algo fapl --labels 1500 --rater synthetic --demos 500 --out runs/fapl
+    fapl train --algo apl --labels 1500 --rater synthetic --out runs/apl
 
     fapl train --algo sac --reward handcrafted --episodes 2000 --humans 5 --seed 0 \\
         --demos 500 --out runs/sac-h5
@@ -49,6 +52,22 @@ _TOP = (
     "temporary_episodes",
     "entropy_k",
     "entropy_reference",
+    "labels",
+    "labels_per_round",
+    "round_every",
+    "segment_length",
+    "segment_pool",
+    "selection",
+    "oversample",
+    "rater",
+    "rater_beta",
+    "rater_gamma",
+    "rater_mistake",
+    "rater_tie",
+    "reward_members",
+    "reward_hidden",
+    "reward_epochs",
+    "heldout_segments",
     "eval_every",
     "eval_episodes",
     "eval_first_case",
@@ -94,18 +113,25 @@ def register(subparsers: Any) -> None:
     """Add ``train`` to the ``fapl`` command line."""
     p = subparsers.add_parser(
         "train",
-        help="train SAC on the handcrafted or the state-entropy reward",
+        help="train SAC on the handcrafted, the state-entropy or a learnt reward (FAPL, APL)",
         description=(
-            "Train SAC with the handcrafted (Eq. 1) or the state-entropy reward. Unset options "
+            "Train SAC with the handcrafted (Eq. 1) or the state-entropy reward, or run FAPL / "
+            "APL (a reward learnt from preferences of a synthetic rater). Unset options "
             "keep TrainConfig's defaults (in parentheses); see docs/trainer.md."
         ),
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     g = p.add_argument_group("run")
-    g.add_argument("--algo", help="RL algorithm: sac (sac)")
     g.add_argument(
-        "--reward", help="handcrafted (Eq. 1) | entropy (k-NN state entropy) (handcrafted)"
+        "--algo",
+        help="sac (SAC on --reward) | fapl (Algorithm 3: demonstrations and curious exploration, "
+        "then preference rounds) | apl (preference rounds from a random policy) (sac)",
+    )
+    g.add_argument(
+        "--reward",
+        help="handcrafted (Eq. 1) | entropy (k-NN state entropy) with sac; learnt with fapl / "
+        "apl (handcrafted; fapl / apl: learnt)",
     )
     g.add_argument("--preset", help="scenario preset: fapl | crowdnav (fapl)")
     g.add_argument("--humans", type=int, help="humans per episode (5)")
@@ -164,6 +190,56 @@ def register(subparsers: Any) -> None:
         dest="entropy_reference",
         type=int,
         help="reference states per k-NN search (16384)",
+    )
+    g = p.add_argument_group("preference learning (--algo fapl | apl; Algorithms 2-3)")
+    g.add_argument("--labels", type=int, help="total queries M over the run (1500)")
+    g.add_argument(
+        "--labels-per-round", dest="labels_per_round", type=int, help="queries per round (50)"
+    )
+    g.add_argument(
+        "--round-every",
+        dest="round_every",
+        type=int,
+        help="transitions between preference rounds (5000)",
+    )
+    g.add_argument(
+        "--segment-length", dest="segment_length", type=int, help="steps per segment (35)"
+    )
+    g.add_argument(
+        "--segment-pool",
+        dest="segment_pool",
+        type=int,
+        help="recent segments kept as query candidates (1000)",
+    )
+    g.add_argument(
+        "--selection", help="query selection: disagreement | uniform | entropy (disagreement)"
+    )
+    g.add_argument("--oversample", type=int, help="candidate pairs drawn per query kept (10)")
+    g.add_argument("--rater", help="judgement source: synthetic (synthetic)")
+    g.add_argument(
+        "--rater-beta", dest="rater_beta", type=float, help="rater rationality, inf: exact (inf)"
+    )
+    g.add_argument(
+        "--rater-gamma", dest="rater_gamma", type=float, help="rater myopic discount (1.0)"
+    )
+    g.add_argument(
+        "--rater-mistake", dest="rater_mistake", type=float, help="rater mistake rate (0.0)"
+    )
+    g.add_argument("--rater-tie", dest="rater_tie", type=float, help="rater tie threshold (0.0)")
+    g.add_argument(
+        "--reward-members", dest="reward_members", type=int, help="reward ensemble size (3)"
+    )
+    g.add_argument(
+        "--reward-hidden", dest="reward_hidden", type=int, help="reward model width (256)"
+    )
+    g.add_argument(
+        "--reward-epochs", dest="reward_epochs", type=int, help="most epochs per refit (50)"
+    )
+    g.add_argument(
+        "--heldout-segments",
+        dest="heldout_segments",
+        type=int,
+        help="held-out segments per scripted behaviour for the Spearman, 0: none (20)",
     )
     g = p.add_argument_group("SAC")
     g.add_argument("--gamma", type=float, help="discount (0.99)")

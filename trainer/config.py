@@ -23,12 +23,18 @@ from typing import Any
 from trainer.expert import ExpertConfig
 from trainer.sac import SACConfig
 
-__all__ = ["REWARDS", "ALGOS", "PRESETS", "RESUMABLE_FIELDS", "TrainConfig"]
+__all__ = ["REWARDS", "ALGOS", "SELECTIONS", "RATERS", "PRESETS", "RESUMABLE_FIELDS", "TrainConfig"]
 
-#: ``--reward`` choices: the env's Eq. 1, or the k-NN state entropy alone (Algorithm 1).
-REWARDS = ("handcrafted", "entropy")
-#: ``--algo`` choices.
-ALGOS = ("sac",)
+#: ``--reward`` choices: the env's Eq. 1, the k-NN state entropy alone (Algorithm 1), or
+#: the reward learnt from preferences (``algo`` "fapl" / "apl" only, and always theirs).
+REWARDS = ("handcrafted", "entropy", "learnt")
+#: ``--algo`` choices: plain SAC on ``reward``, FAPL (Algorithm 3: hybrid experience, then
+#: preference rounds) and APL (the preference rounds from a random policy).
+ALGOS = ("sac", "fapl", "apl")
+#: ``--selection`` choices (trainer.preference.selection).
+SELECTIONS = ("uniform", "disagreement", "entropy")
+#: ``--rater`` choices: the in-process synthetic rater (trainer.preference.synthetic).
+RATERS = ("synthetic",)
 #: Scenario presets of envsim.
 PRESETS = ("fapl", "crowdnav")
 #: Fields that may differ between a checkpoint and the run resuming it: the length of the
@@ -56,19 +62,25 @@ class TrainConfig:
 
     # --- what to train -----------------------------------------------------------------
     algo: str = "sac"
-    """The RL algorithm; only "sac" (the paper's Eq. 2-4)."""
-    reward: str = "handcrafted"
+    """"sac": SAC (the paper's Eq. 2-4) on ``reward``; "fapl": Algorithm 3 -- demonstrations
+    and ``exploration_episodes`` of curious exploration, then SAC on the reward learnt in
+    preference rounds; "apl": the preference rounds from a random policy, without
+    demonstrations or exploration (trainer.preference.loop)."""
+    reward: str | None = None
     """Training reward: "handcrafted" (the env's Eq. 1: collision -0.25, discomfort
     -0.1 + d/2 below 0.2 m, goal +1) or "entropy" (k-NN state entropy, Eq. 6: Algorithm 1's
-    curious exploration)."""
+    curious exploration) with ``algo="sac"``; "learnt" (the only choice, and the default,
+    with "fapl" / "apl"). None: "handcrafted" for "sac"."""
     preset: str = "fapl"
     """envsim scenario preset: "fapl" (the paper's arena) or "crowdnav"."""
     humans: int = 5
     """Number of humans N in every episode (the paper: 5, 10, 15)."""
     episodes: int | None = None
     """Training episodes to run (summed over the vector env's worlds). None: 10,000 with
-    the handcrafted reward (the paper's training length), ``exploration_episodes`` with the
-    entropy reward (of which it may be at most ``exploration_episodes``)."""
+    the handcrafted reward and APL (the paper's training length), ``exploration_episodes``
+    with the entropy reward (of which it may be at most ``exploration_episodes``),
+    ``exploration_episodes`` + 10,000 with FAPL (whose episodes count its exploration; it
+    must be more than ``exploration_episodes``)."""
     seed: int = 0
     """Seed of everything random in the run: networks, noise, minibatches, environments,
     demonstrations. The same seed and config give the same run bit for bit."""
@@ -111,6 +123,44 @@ class TrainConfig:
     entropy_reference: int = 16_384
     """Reference states of the k-NN search per update: all of EB U B while it holds at most
     this many, else a uniform sample of this many (bounds the cost of an update)."""
+
+    # --- preference learning (Algorithms 2-3; algo "fapl" / "apl") --------------------------
+    labels: int = 1_500
+    """Total queries M asked over the run (the paper: 1,500); rounds stop when used."""
+    labels_per_round: int = 50
+    """Queries asked in each preference round (the last one may ask fewer)."""
+    round_every: int = 5_000
+    """Environment transitions between preference rounds. The first round: FAPL when its
+    exploration ends, APL once ``learning_starts`` transitions were collected."""
+    segment_length: int = 35
+    """Steps per segment to label (the paper: 35)."""
+    segment_pool: int = 1_000
+    """Candidate segments kept: the most recent ones cut from finished online episodes."""
+    selection: str = "disagreement"
+    """Query selection: "disagreement" (ensemble std of P(A > B); FAPL's), "uniform" or
+    "entropy"; the first round is always uniform."""
+    oversample: int = 10
+    """Candidate pairs drawn per query kept (the selection's pool factor)."""
+    rater: str = "synthetic"
+    """Judgement source: "synthetic" (an in-process B-Pref rater on the ground-truth social
+    score of the rater view, trainer.preference)."""
+    rater_beta: float = math.inf
+    """Synthetic rater's rationality beta (inf: deterministic)."""
+    rater_gamma: float = 1.0
+    """Synthetic rater's myopic discount (1: none)."""
+    rater_mistake: float = 0.0
+    """Synthetic rater's probability of flipping a label."""
+    rater_tie: float = 0.0
+    """Synthetic rater's tie threshold: returns closer than this are labelled 0.5."""
+    reward_members: int = 3
+    """Reward-ensemble members (the paper / PEBBLE: 3)."""
+    reward_hidden: int = 256
+    """Hidden width of each of the reward model's 3 hidden layers (the paper: 256)."""
+    reward_epochs: int = 50
+    """Most epochs of each warm-started refit (early stopping on held-out judgements)."""
+    heldout_segments: int = 20
+    """Held-out segments per scripted behaviour (8 behaviours) the per-round Spearman and
+    collision AUC are measured on (0: not measured)."""
 
     # --- evaluation ------------------------------------------------------------------------
     eval_every: int = 500
@@ -170,15 +220,64 @@ class TrainConfig:
                 raise fail(name, f"an integer >= {minimum}")
             return v
 
-        for name, choices in (("algo", ALGOS), ("reward", REWARDS), ("preset", PRESETS)):
+        preference = self.algo in ("fapl", "apl")
+        if self.reward is None and self.algo in ALGOS:
+            object.__setattr__(self, "reward", "learnt" if preference else "handcrafted")
+        for name, choices in (
+            ("algo", ALGOS),
+            ("reward", REWARDS),
+            ("preset", PRESETS),
+            ("selection", SELECTIONS),
+            ("rater", RATERS),
+        ):
             if getattr(self, name) not in choices:
                 raise fail(name, f"one of {list(choices)}")
+        if preference != (self.reward == "learnt"):
+            raise ValueError(
+                f"TrainConfig.reward must be 'learnt' with algo {self.algo!r} and only then, "
+                f"got {self.reward!r}"
+            )
         integer("humans", 0)
         integer("exploration_episodes", 1)
         if self.episodes is None:
             default = self.exploration_episodes if self.reward == "entropy" else 10_000
+            if self.algo == "fapl":
+                default = self.exploration_episodes + 10_000
             object.__setattr__(self, "episodes", default)
         integer("episodes", 1)
+        if self.algo == "fapl" and self.episodes <= self.exploration_episodes:
+            raise ValueError(
+                f"TrainConfig.episodes ({self.episodes}) must be more than exploration_episodes "
+                f"({self.exploration_episodes}) with algo='fapl': its episodes count the "
+                f"exploration, and the preference rounds come after it"
+            )
+        if self.algo == "apl" and (self.demos or self.demos_from is not None):
+            raise ValueError(
+                "TrainConfig.demos must be 0 (and demos_from None) with algo='apl': APL learns "
+                "from a random policy without demonstrations"
+            )
+        for name, minimum in (
+            ("labels", 1),
+            ("labels_per_round", 1),
+            ("round_every", 1),
+            ("segment_length", 2),
+            ("segment_pool", 2),
+            ("oversample", 1),
+            ("reward_members", 1),
+            ("reward_hidden", 1),
+            ("reward_epochs", 1),
+            ("heldout_segments", 0),
+        ):
+            integer(name, minimum)
+        for name, ok, expected in (
+            ("rater_beta", lambda v: v > 0, "a number > 0 (inf: deterministic)"),
+            ("rater_gamma", lambda v: 0 < v <= 1, "a number in (0, 1]"),
+            ("rater_mistake", lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+            ("rater_tie", lambda v: 0 <= v < math.inf, "a finite number >= 0"),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v) or not ok(v):
+                raise fail(name, expected)
         integer("seed", 0)
         integer("num_envs", 1)
         integer("buffer_capacity", 1)
@@ -212,13 +311,13 @@ class TrainConfig:
                 f"TrainConfig.entropy_reference ({self.entropy_reference}) must be larger than "
                 f"entropy_k ({self.entropy_k})"
             )
-        if self.reward == "entropy":
-            if self.episodes > self.exploration_episodes:
+        if self.reward == "entropy" or self.algo == "fapl":
+            if self.reward == "entropy" and self.episodes > self.exploration_episodes:
                 raise ValueError(
                     f"TrainConfig.episodes ({self.episodes}) must be <= exploration_episodes "
                     f"({self.exploration_episodes}) with reward='entropy': curious exploration "
-                    f"is Algorithm 1's pre-training phase; the reward-model phase is not part of "
-                    f"this trainer"
+                    f"is Algorithm 1's pre-training phase; the preference rounds after it are "
+                    f"algo='fapl'"
                 )
             if self.entropy_k >= self.batch_size:
                 raise ValueError(

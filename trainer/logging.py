@@ -41,7 +41,16 @@ __all__ = ["NAMESPACES", "WALL_CLOCK_KEYS", "MetricLogger", "ProgressBar", "read
 #: The allowed first components of a metric key.
 NAMESPACES = ("charts", "losses")
 #: Keys whose value depends on the wall clock (not reproducible across runs).
-WALL_CLOCK_KEYS = frozenset({"charts/SPS", "charts/episodes_per_s", "charts/updates_per_s"})
+WALL_CLOCK_KEYS = frozenset(
+    {
+        "charts/SPS",
+        "charts/episodes_per_s",
+        "charts/updates_per_s",
+        "charts/pref_fit_s",
+        "charts/pref_relabel_s",
+        "charts/pref_relabel_share",
+    }
+)
 
 _KEY = re.compile(r"^(?P<ns>[a-z]+)/[A-Za-z0-9_./-]+$")
 

@@ -69,9 +69,16 @@ import torch
 from trainer.buffers import ReplayBuffer
 from trainer.checkpoint import Checkpoint, has_checkpoint, load_checkpoint, save_checkpoint
 from trainer.config import RESUMABLE_FIELDS, TrainConfig
-from trainer.hybrid import demonstrations_for, destination, make_reward, store_demonstrations
+from trainer.hybrid import (
+    Destination,
+    demonstrations_for,
+    destination,
+    make_reward,
+    store_demonstrations,
+)
 from trainer.logging import MetricLogger, ProgressBar
 from trainer.obs import ObsSpec
+from trainer.preference.loop import PREFERENCE_ALGOS, PreferenceReward
 from trainer.sac import SAC
 
 __all__ = [
@@ -316,7 +323,13 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
     seeds = _seeds(cfg.seed)
     spec = ObsSpec(cfg.humans)
     agent = SAC(spec, 2, cfg.sac, seed=seeds["agent"])
-    reward = make_reward(cfg, spec)
+    preference = cfg.algo in PREFERENCE_ALGOS
+    if preference:
+        from envsim.scenarios import make_config
+
+        reward: Any = PreferenceReward(cfg, spec, make_config(cfg.preset).fov)
+    else:
+        reward = make_reward(cfg, spec)
     bar = ProgressBar(
         cfg.episodes, enabled=cfg.progress, interval=cfg.progress_every, window=SUCCESS_WINDOW
     )
@@ -457,6 +470,37 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             f"({time.perf_counter() - t_eval:.1f} s{note})"
         )
 
+    def preference_round() -> None:
+        explored = reward.phase == "explore"
+        metrics = reward.run_round([eb, b], loop.global_step, time.perf_counter() - t0)
+        if explored:
+            bar.announce(
+                f"curious exploration done at episode {loop.episodes_done}: B moved into EB "
+                f"({len(eb)} transitions); SAC continues on the learnt reward"
+            )
+        if metrics is None:
+            return
+        logger.log_dict(metrics, loop.global_step)
+        line = (
+            f"preference round {reward.rounds}: {reward.labels_used}/{cfg.labels} labels, "
+            f"{len(reward.prefs)} pairs labelled"
+        )
+        if "charts/pref_fit_s" in metrics:
+            line += (
+                f"; fit {metrics['charts/pref_fit_s']:.1f} s (epoch "
+                f"{metrics['charts/pref_fit_epochs']} kept, held-out judgements accuracy "
+                f"{metrics['charts/pref_val_accuracy']:.2f}), relabel "
+                f"{metrics['charts/pref_relabel_rows']} rows {metrics['charts/pref_relabel_s']:.2f} s"
+                f" ({100 * metrics['charts/pref_relabel_share']:.1f} % of the wall time)"
+            )
+        if "charts/pref_spearman" in metrics:
+            line += (
+                f"; held-out segments: Spearman {metrics['charts/pref_spearman']:.3f}, "
+                f"collision AUC {metrics['charts/pref_collision_auc']:.3f}, pair accuracy "
+                f"{metrics['charts/pref_accuracy']:.3f}"
+            )
+        bar.announce(line)
+
     def stop_here() -> None:
         assert stop.signum is not None
         path = checkpoint(quiet=True)
@@ -485,8 +529,20 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             else:
                 actions = agent.act(spec.flatten(obs))
             pending = envs.autoreset_pending  # these worlds only reset in this step
+            state_before = envs.full_state() if preference else None
             next_obs, rewards, terminated, truncated, info = envs.step(actions)
             live = ~pending
+            if preference:  # the rater view of the episodes being collected
+                reward.recorder.observe(
+                    state_before,
+                    actions,
+                    rewards,
+                    info,
+                    spec.flatten(obs),
+                    live,
+                    terminated | truncated,
+                    loop.episode_offset + loop.ep_index,
+                )
 
             # --- store each live world's transition in its episode's buffer
             flat, flat_next = spec.flatten(obs), spec.flatten(next_obs)
@@ -494,8 +550,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                 rows = [
                     i
                     for i in np.flatnonzero(live)
-                    if destination(cfg.reward, int(loop.ep_index[i]), cfg.temporary_episodes).buffer
-                    == name
+                    if _destination(cfg, reward, int(loop.ep_index[i])).buffer == name
                 ]
                 if rows:
                     _store(
@@ -541,8 +596,16 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             loop.begin_episodes(np.flatnonzero(pending))
             obs = next_obs
 
+            # --- preference round (FAPL / APL): query, refit the reward, relabel EB and B
+            if preference and reward.due(loop.global_step, loop.episodes_done):
+                preference_round()
+
             # --- SAC updates: updates_per_step per collected transition
-            if loop.global_step >= cfg.learning_starts and len(eb) + len(b) >= cfg.batch_size:
+            if (
+                loop.global_step >= cfg.learning_starts
+                and len(eb) + len(b) >= cfg.batch_size
+                and (not preference or reward.ready)
+            ):
                 loop.update_credit += int(live.sum()) * cfg.updates_per_step
                 n_updates = int(loop.update_credit)
                 loop.update_credit -= n_updates
@@ -613,13 +676,23 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
     )
 
 
+def _destination(cfg: TrainConfig, reward: Any, online_episode: int) -> Destination:
+    """The buffer of an online episode's transitions (the preference loop's phases decide
+    for FAPL / APL, :meth:`trainer.preference.loop.PreferenceReward.destination`)."""
+    if isinstance(reward, PreferenceReward):
+        return reward.destination(online_episode)
+    return destination(cfg.reward, online_episode, cfg.temporary_episodes)
+
+
 def _make_buffers(
     cfg: TrainConfig, spec: ObsSpec, env_config: Any
 ) -> tuple[ReplayBuffer, ReplayBuffer]:
     """EB of ``buffer_capacity`` rows; B sized for ``temporary_episodes`` full episodes."""
     eb = ReplayBuffer(cfg.buffer_capacity, spec.dim, 2, name="EB")
     b_rows = (
-        cfg.temporary_episodes * _max_episode_steps(env_config) if cfg.reward == "entropy" else 1
+        cfg.temporary_episodes * _max_episode_steps(env_config)
+        if cfg.reward == "entropy" or cfg.algo == "fapl"
+        else 1
     )
     b = ReplayBuffer(max(1, min(cfg.buffer_capacity, b_rows)), spec.dim, 2, name="B")
     return eb, b
@@ -647,11 +720,7 @@ def _store(
         "terminated": terminated[idx],
         "truncated": truncated[idx],
         "source": np.array(
-            [
-                destination(cfg.reward, int(loop.ep_index[i]), cfg.temporary_episodes).source
-                for i in idx
-            ],
-            np.int8,
+            [_destination(cfg, reward, int(loop.ep_index[i])).source for i in idx], np.int8
         ),
         "episode": loop.episode_offset + loop.ep_index[idx],
         "step": loop.ep_length[idx],

@@ -1,0 +1,247 @@
+"""The FAPL and APL loops (Algorithm 3) end to end on tiny budgets, their resume, their config."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from test_checkpoint import assert_same_state, reproducible_rows, same_buffers
+
+from trainer.buffers import Source
+from trainer.checkpoint import load_checkpoint
+from trainer.config import TrainConfig
+from trainer.logging import read_metrics
+from trainer.preference.loop import PreferenceReward
+from trainer.sac import SACConfig
+from trainer.train import train
+
+TINY_SAC = SACConfig(
+    hidden_sizes=(32, 32),
+    encoder_human_hidden=16,
+    encoder_embed_dim=8,
+    encoder_attention_hidden=8,
+    encoder_robot_dim=8,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny(tmp_path, name, algo, **kw) -> TrainConfig:
+    base = dict(
+        algo=algo,
+        episodes=14,
+        num_envs=3,
+        humans=3,
+        learning_starts=64,
+        random_steps=40,
+        batch_size=32,
+        buffer_capacity=4000,
+        updates_per_step=0.25,
+        eval_every=0,
+        checkpoint_every=0,
+        checkpoint_minutes=0,
+        log_every=10,
+        progress=False,
+        tensorboard=False,
+        sac=TINY_SAC,
+        labels=30,
+        labels_per_round=10,
+        round_every=150,
+        segment_length=10,
+        segment_pool=50,
+        reward_hidden=32,
+        reward_epochs=10,
+        heldout_segments=3,
+        out=str(tmp_path / name),
+    )
+    if algo == "fapl":
+        base.update(exploration_episodes=6, temporary_episodes=2, demos=2)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _rounds(run_dir) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {}
+    for _, key, value in read_metrics(run_dir):
+        if key.startswith("charts/pref_"):
+            out.setdefault(key, []).append(value)
+    return out
+
+
+def _reward(run_dir) -> PreferenceReward:
+    ckpt = load_checkpoint(run_dir)
+    cfg = TrainConfig.from_saved(ckpt.config)
+    from trainer.obs import ObsSpec
+
+    r = PreferenceReward(cfg, ObsSpec(cfg.humans), math.pi / 2)
+    r.load_state_dict(ckpt.state["reward"])
+    return r
+
+
+def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
+    cfg = tiny(tmp_path, "fapl", "fapl")
+    result = train(cfg)
+    rounds = _rounds(cfg.out)
+    assert rounds["charts/pref_labels"] == [10, 20, 30]  # until the budget M is used
+    for key in ("pref_spearman", "pref_collision_auc", "pref_accuracy", "pref_relabel_s"):
+        assert len(rounds[f"charts/{key}"]) == 3, key
+    assert all(-1 <= v <= 1 for v in rounds["charts/pref_spearman"])
+    buffers = load_checkpoint(cfg.out).buffers
+    eb, b = buffers["EB"], buffers["B"]
+    assert len(b["obs"]) == 0  # B moved into EB at the end of exploration
+    sources = set(np.unique(eb["source"]).tolist())
+    assert {Source.EXPERT, Source.TEMPORARY, Source.EXPLORATION, Source.POLICY} <= sources
+    assert eb["has_reward"].all()  # demonstrations and exploration rows relabelled
+    reward = _reward(cfg.out)
+    assert reward.phase == "learn" and reward.labels_used == 30 and reward.rounds == 3
+    assert reward.source.cursor == len(reward.judgements) == 30
+    # every row holds the learnt reward of the final model (relabelled or labelled on arrival)
+    expect = reward.model.predict(eb["obs"], eb["actions"])
+    np.testing.assert_allclose(eb["rewards"], expect, atol=1e-5)
+    # the labelled segments' inputs are the buffer rows of their episode
+    seg_id = reward.lab_ids[0]
+    episode, start = (int(x) for x in seg_id[2:].split("/"))
+    rows = np.flatnonzero(eb["episode"] == episode)
+    rows = rows[np.argsort(eb["step"][rows])][start : start + cfg.segment_length]
+    feats = np.concatenate([eb["obs"][rows], eb["actions"][rows]], axis=1)
+    np.testing.assert_array_equal(reward.lab_feats[0], feats)
+    assert result.num_updates > 0
+
+
+def test_a_tiny_apl_run_starts_from_a_random_policy_and_waits_for_the_first_fit(tmp_path):
+    cfg = tiny(tmp_path, "apl", "apl")
+    result = train(cfg)
+    rounds = _rounds(cfg.out)
+    assert rounds["charts/pref_labels"] == [10, 20, 30]
+    eb = load_checkpoint(cfg.out).buffers["EB"]
+    assert set(np.unique(eb["source"]).tolist()) == {Source.POLICY}
+    assert eb["has_reward"].all()
+    steps = [s for s, k, _ in read_metrics(cfg.out) if k == "charts/pref_labels"]
+    first_loss = min(s for s, k, _ in read_metrics(cfg.out) if k.startswith("losses/"))
+    assert steps[0] >= cfg.learning_starts and first_loss >= steps[0]  # no SAC before a fit
+    assert result.num_updates > 0
+
+
+def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
+    whole = train(tiny(tmp_path, "whole", "fapl"))
+    first = train(tiny(tmp_path, "split", "fapl", episodes=8))
+    assert first.episodes < whole.episodes
+    mid = _reward(tmp_path / "split")
+    assert mid.phase == "learn" and 0 < mid.labels_used < 30  # stopped between rounds
+    assert any(mid.recorder.steps)  # with episodes in progress
+    rest = train(tiny(tmp_path, "split", "fapl"), resume=True)
+    assert (rest.episodes, rest.global_step, rest.num_updates) == (
+        whole.episodes,
+        whole.global_step,
+        whole.num_updates,
+    )
+    assert_same_state(whole.agent, rest.agent)
+    same_buffers(tmp_path / "whole", tmp_path / "split")
+    assert reproducible_rows(tmp_path / "whole") == reproducible_rows(tmp_path / "split")
+    a, b = _reward(tmp_path / "whole"), _reward(tmp_path / "split")
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+    assert a.judgements == b.judgements and a.pairs == b.pairs
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"algo": "fapl", "reward": "entropy"}, "reward"),
+        ({"reward": "learnt"}, "reward"),
+        ({"algo": "fapl", "episodes": 100, "exploration_episodes": 100}, "episodes"),
+        ({"algo": "apl", "demos": 5}, "demos"),
+        ({"algo": "fapl", "labels": 0}, "labels"),
+        ({"algo": "fapl", "labels_per_round": 0}, "labels_per_round"),
+        ({"algo": "fapl", "round_every": 0}, "round_every"),
+        ({"algo": "fapl", "segment_length": 1}, "segment_length"),
+        ({"algo": "fapl", "selection": "best"}, "selection"),
+        ({"algo": "fapl", "rater": "people"}, "rater"),
+        ({"algo": "fapl", "rater_beta": 0.0}, "rater_beta"),
+        ({"algo": "fapl", "rater_gamma": 1.5}, "rater_gamma"),
+        ({"algo": "fapl", "rater_mistake": -0.1}, "rater_mistake"),
+        ({"algo": "fapl", "rater_tie": math.nan}, "rater_tie"),
+        ({"algo": "apl", "heldout_segments": -1}, "heldout_segments"),
+        ({"algo": "apl", "reward_epochs": 0}, "reward_epochs"),
+    ],
+)
+def test_preference_config_is_validated(changes, field):
+    with pytest.raises(ValueError, match=rf"^TrainConfig\.{field}\b"):
+        TrainConfig(**changes)
+
+
+def test_preference_config_defaults_and_round_trip():
+    fapl = TrainConfig(algo="fapl")
+    assert fapl.reward == "learnt" and fapl.episodes == 3_000 + 10_000
+    assert (fapl.labels, fapl.segment_length, fapl.selection) == (1500, 35, "disagreement")
+    assert TrainConfig(algo="apl").episodes == 10_000
+    assert TrainConfig().reward == "handcrafted"
+    assert TrainConfig.from_dict(fapl.to_dict()) == fapl  # rater_beta = inf survives JSON
+    import json
+
+    assert TrainConfig.from_dict(json.loads(json.dumps(fapl.to_dict()))) == fapl
+
+
+PREFERENCE_FIELDS = (
+    "labels",
+    "labels_per_round",
+    "round_every",
+    "segment_length",
+    "segment_pool",
+    "selection",
+    "oversample",
+    "rater",
+    "rater_beta",
+    "rater_gamma",
+    "rater_mistake",
+    "rater_tie",
+    "reward_members",
+    "reward_hidden",
+    "reward_epochs",
+    "heldout_segments",
+)
+
+
+def test_fapl_train_help_shows_every_preference_option_with_its_default(capsys):
+    import re
+
+    from fapl.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    defaults = TrainConfig()
+    for name in PREFERENCE_FIELDS:
+        option = "--" + name.replace("_", "-")
+        found = re.search(rf"{option} [A-Z_]+ [^(]*\(([^)]*)\)", text)
+        assert found, option
+        value = getattr(defaults, name)
+        shown = found.group(1)
+        assert (shown == value) if isinstance(value, str) else float(shown) == value, option
+
+
+def test_the_cli_builds_a_fapl_config():
+    import argparse
+
+    from trainer.cli import build_config, register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(
+        ["train", "--algo", "fapl", "--labels", "300", "--rater", "synthetic", "--rater-beta", "2"]
+    )
+    cfg, resume = build_config(args)
+    assert (cfg.algo, cfg.reward, cfg.labels, cfg.rater_beta, resume) == (
+        "fapl",
+        "learnt",
+        300,
+        2.0,
+        False,
+    )

@@ -1,0 +1,438 @@
+"""The FAPL and APL loops' preference part (paper Algorithms 2-3) inside ``trainer.train``.
+
+:class:`PreferenceReward` is the reward object of a run with ``algo="fapl"`` or ``"apl"``
+(:func:`trainer.train.train` drives it exactly like the handcrafted and the entropy reward:
+``label``, ``sample``, ``state_dict``), plus the preference rounds:
+
+- **phases** (FAPL): ``"explore"`` -- Algorithm 1's curious exploration, the entropy reward
+  of :class:`trainer.hybrid.EntropyReward`, the first ``temporary_episodes`` online episodes
+  into B and the rest into EB -- until ``exploration_episodes`` episodes have finished; then
+  ``"learn"``: the first preference round runs at once (it moves B into EB, Algorithm 2's
+  "EB <- EB U B"), every later online episode goes to EB (source ``policy``) and SAC trains on
+  the learnt reward. APL is ``"learn"`` from the start, from a random policy (no
+  demonstrations, no exploration): its first round comes once ``learning_starts``
+  transitions were collected, and SAC does not update before the reward model was fitted
+  once (:attr:`PreferenceReward.ready`).
+- **a round** (:meth:`PreferenceReward.run_round`), every ``round_every`` transitions until
+  ``labels`` queries were asked: ``labels_per_round`` pairs of segments are chosen from the
+  pool of recent segments (``selection``; the first round uniform), judged by the
+  judgement source (the in-process :class:`~trainer.preference.synthetic.SyntheticSource`),
+  the ensemble is refitted (warm start, :class:`~trainer.preference.learn.RewardLearner`) on
+  every label so far, and every row of EB and B is relabelled with the new reward
+  (``ReplayBuffer.relabel``). New rows are labelled by the current model when stored.
+- **what the rater sees** (:class:`SegmentRecorder`): the buffers keep the masked
+  observation only (humans outside the field of view are zeros), so they cannot be
+  replayed. The recorder keeps, beside them, each live world's per-step batched
+  :class:`envsim.state.FullState` (taken before the step), action, reward, info, flat
+  observation and action for the episode being collected; when an episode ends it is cut
+  into end-aligned, non-overlapping ``segment_length``-step segments
+  (:func:`~trainer.preference.segments.cut_windows`), each segment's step records
+  (:func:`envsim.demonstration.records_of_step`) are seen through their rater view (every
+  human, in the field of view or not) and scored
+  (:func:`~trainer.preference.score.step_scores`); the pool keeps the ``segment_pool`` most
+  recent segments as (id, model inputs, per-step scores, collided). Its limit: candidates
+  come only from episodes that finished in the last ``segment_pool`` segments (not from
+  all of EB, nor from demonstrations), and episodes shorter than a segment give none.
+  The model inputs of a segment are exactly the rows its transitions have in the buffers,
+  so the relabelled reward is the one the fit saw.
+
+Diagnostics of every round (metrics.csv / TensorBoard, and one progress line):
+``charts/pref_labels`` (queries asked so far), ``charts/pref_rounds``,
+``charts/pref_val_accuracy`` (the fit's held-out judgements),
+``charts/pref_spearman``, ``charts/pref_collision_auc`` and ``charts/pref_accuracy`` (the
+learnt return against the ground-truth score on a fixed set of held-out segments: 8
+scripted behaviours x ``heldout_segments``, :func:`~trainer.preference.segments.rollout_segments`,
+drawn from the run's seed, never labelled), ``charts/pref_fit_epochs``, and the wall-clock
+ones ``charts/pref_fit_s``, ``charts/pref_relabel_s``, ``charts/pref_relabel_share`` (all
+relabelling so far over the run's wall time in this process).
+
+Everything random comes from generators derived from the run's seed and is checkpointed
+(selection / fitting generator, the source's state, the entropy statistics, the learner's
+weights, Adam state and validation split, the judgements, the labelled segments' inputs,
+the pool and the in-progress episodes), so a resumed run is the uninterrupted one bit for
+bit.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from envsim.demonstration import records_of_step
+from trainer.buffers import ReplayBatch, ReplayBuffer, Source, sample_union
+from trainer.hybrid import Destination, EntropyReward, destination
+from trainer.obs import ObsSpec
+from trainer.preference.aggregate import aggregate
+from trainer.preference.learn import FitConfig, RewardLearner, segment_returns
+from trainer.preference.metrics import collision_auc, label_accuracy, spearman
+from trainer.preference.raters import RaterKnobs, SyntheticRater
+from trainer.preference.score import step_scores
+from trainer.preference.segments import cut_windows
+from trainer.preference.selection import select_pairs
+from trainer.preference.source import Judgement, Pair
+from trainer.preference.synthetic import SyntheticSource
+from trainer.reward_model import RewardEnsemble
+
+__all__ = ["PREFERENCE_ALGOS", "PoolSegment", "SegmentRecorder", "PreferenceReward"]
+
+#: ``TrainConfig.algo`` values that learn the reward from preferences.
+PREFERENCE_ALGOS = ("fapl", "apl")
+
+
+@dataclass(frozen=True)
+class PoolSegment:
+    """A candidate segment: ``features`` (L, D + 2) float32 model inputs (the buffer rows'
+    observation and action), ``scores`` (L,) the ground-truth score per step from the rater
+    view, ``collided`` whether a step is a collision."""
+
+    segment_id: str
+    features: np.ndarray
+    scores: np.ndarray
+    collided: bool
+
+
+class SegmentRecorder:
+    """Per-world step records of the episodes being collected, cut into a bounded pool of
+    recent segments when they end (module docstring)."""
+
+    def __init__(self, num_envs: int, length: int, capacity: int, fov: float) -> None:
+        self.length = length
+        self.fov = fov
+        self.steps: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
+        self.pool: deque[PoolSegment] = deque(maxlen=capacity)
+        self.cut = 0  # segments cut so far
+
+    def observe(
+        self,
+        state: Any,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        info: dict[str, np.ndarray],
+        flat: np.ndarray,
+        live: np.ndarray,
+        done: np.ndarray,
+        episodes: np.ndarray,
+    ) -> None:
+        """One vector step: ``state`` the batched FullState before it, ``flat`` the flat
+        observations stored as the rows' obs; ``live`` worlds stored a transition, ``done``
+        ones ended their episode ``episodes[i]`` with it."""
+        for i in np.flatnonzero(live):
+            self.steps[i].append((state, actions, rewards, info, flat[i], actions[i]))
+            if done[i]:
+                self._finish(int(i), int(episodes[i]))
+                self.steps[i] = []
+
+    def _finish(self, i: int, episode: int) -> None:
+        steps = self.steps[i]
+        for start in cut_windows(len(steps), self.length):
+            window = steps[start : start + self.length]
+            records = [records_of_step(st, i, a[i], r[i], inf) for st, a, r, inf, _, _ in window]
+            scores = step_scores([rec.rater_view(self.fov) for rec in records])
+            features = np.concatenate(
+                [np.stack([w[4] for w in window]), np.stack([w[5] for w in window])], axis=1
+            ).astype(np.float32)
+            self.pool.append(
+                PoolSegment(
+                    f"ep{episode}/{start}",
+                    features,
+                    scores,
+                    any(rec.events.collision for rec in records),
+                )
+            )
+            self.cut += 1
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"steps": [list(s) for s in self.steps], "pool": list(self.pool), "cut": self.cut}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.steps = [list(s) for s in state["steps"]]
+        self.pool = deque(state["pool"], maxlen=self.pool.maxlen)
+        self.cut = int(state["cut"])
+
+
+def _seeds(seed: int) -> dict[str, int]:
+    model, rng, rater, heldout = np.random.SeedSequence([seed, 10]).generate_state(4)
+    return {
+        "model": int(model) >> 1,
+        "rng": int(rng),
+        "rater": int(rater),
+        "heldout": int(heldout),
+    }
+
+
+class PreferenceReward:
+    """The learnt reward of FAPL / APL, with its preference rounds (module docstring).
+
+    ``cfg``: the run's :class:`trainer.config.TrainConfig`; ``fov`` the robot's field of
+    view (the rater view's wedge)."""
+
+    name = "learnt"
+
+    def __init__(self, cfg: Any, spec: ObsSpec, fov: float) -> None:
+        self.cfg = cfg
+        self.spec = spec
+        self.fov = fov
+        seeds = _seeds(cfg.seed)
+        self.phase = "explore" if cfg.algo == "fapl" else "learn"
+        self.entropy = (
+            EntropyReward(spec, cfg.entropy_k, cfg.entropy_reference)
+            if cfg.algo == "fapl"
+            else None
+        )
+        self.model = RewardEnsemble(
+            spec.dim, 2, members=cfg.reward_members, hidden=cfg.reward_hidden, seed=seeds["model"]
+        )
+        epochs = cfg.reward_epochs
+        self.learner = RewardLearner(
+            self.model,
+            FitConfig(max_epochs=epochs, min_epochs=min(5, epochs), patience=10),
+        )
+        self.rng = np.random.default_rng(seeds["rng"])
+        self._scores: dict[str, np.ndarray] = {}
+        knobs = RaterKnobs(
+            beta=cfg.rater_beta,
+            gamma=cfg.rater_gamma,
+            mistake=cfg.rater_mistake,
+            tie_threshold=cfg.rater_tie,
+        )
+        self.source = SyntheticSource(
+            self._scores,
+            [SyntheticRater("synthetic", knobs)],
+            np.random.default_rng(seeds["rater"]),
+        )
+        self.recorder = SegmentRecorder(cfg.num_envs, cfg.segment_length, cfg.segment_pool, fov)
+        self.fitted = False
+        self.labels_used = 0  # queries asked (the budget ``labels`` counts these)
+        self.rounds = 0
+        self.next_round = cfg.learning_starts if cfg.algo == "apl" else None
+        self.asked: set[tuple[str, str]] = set()
+        self.judgements: list[Judgement] = []
+        self.lab_ids: list[str] = []
+        self.lab_feats: list[np.ndarray] = []
+        self.pairs: list[tuple[int, int]] = []
+        self.prefs: list[float] = []
+        self.relabel_seconds = 0.0
+        self._heldout_seed = seeds["heldout"]
+        self._heldout: dict[str, np.ndarray] | None = None
+
+    # ----------------------------------------------------------------- reward protocol
+    @property
+    def ready(self) -> bool:
+        """Whether minibatches can be drawn: always while exploring, then once fitted."""
+        return self.phase == "explore" or self.fitted
+
+    def destination(self, online_episode: int) -> Destination:
+        """The buffer of an online episode's transitions now (module docstring: phases)."""
+        if self.phase == "explore":
+            return destination("entropy", online_episode, self.cfg.temporary_episodes)
+        if self.cfg.algo == "fapl" and online_episode < self.cfg.exploration_episodes:
+            return Destination("EB", Source.EXPLORATION)  # began exploring; B is gone
+        return Destination("EB", Source.POLICY)
+
+    def prepare(self, buffers: Sequence[ReplayBuffer]) -> None:
+        """Nothing to label before the first fit."""
+
+    def label(self, obs, actions, next_obs, **events: Any) -> np.ndarray | None:
+        if self.phase == "explore" or not self.fitted:
+            return None
+        return self.model.predict(obs, actions)
+
+    def sample(
+        self, buffers: Sequence[ReplayBuffer], batch_size: int, rng: np.random.Generator
+    ) -> tuple[ReplayBatch, dict[str, float]]:
+        if self.phase == "explore":
+            assert self.entropy is not None
+            return self.entropy.sample(buffers, batch_size, rng)
+        return sample_union(buffers, batch_size, rng), {}
+
+    # -------------------------------------------------------------------------- rounds
+    def due(self, global_step: int, episodes_done: int) -> bool:
+        """Whether a preference round runs at the end of this step."""
+        if self.labels_used >= self.cfg.labels:
+            return False
+        if self.phase == "explore":
+            return episodes_done >= self.cfg.exploration_episodes
+        return global_step >= self.next_round and len(self.recorder.pool) >= 2
+
+    def _heldout_set(self) -> dict[str, np.ndarray] | None:
+        cfg = self.cfg
+        if cfg.heldout_segments == 0:
+            return None
+        if self._heldout is None:
+            from trainer.preference.score import segment_scores
+            from trainer.preference.segments import rollout_segments
+
+            rng = np.random.default_rng(self._heldout_seed)
+            s = rollout_segments(
+                cfg.heldout_segments,
+                rng,
+                humans=cfg.humans,
+                preset=cfg.preset,
+                length=cfg.segment_length,
+                num_envs=8,
+                run="heldout",
+            )
+            scores = np.array([segment_scores(g, fov=self.fov).sum() for g in s.segments])
+            tp = np.stack([rng.permutation(len(s))[:2] for _ in range(1000)])
+            gt = scores[tp[:, 0]] - scores[tp[:, 1]]
+            self._heldout = {
+                "features": s.features(),
+                "scores": scores,
+                "collided": s.collided,
+                "pairs": tp[gt != 0],
+                "prefs": (gt[gt != 0] > 0).astype(np.float64),
+            }
+        return self._heldout
+
+    def _choose(self, want: int) -> list[tuple[PoolSegment, PoolSegment]]:
+        pool = list(self.recorder.pool)
+        method = self.cfg.selection if self.fitted else "uniform"
+        returns = None
+        if method != "uniform":
+            feats = np.stack([p.features for p in pool])
+            returns = segment_returns(self.model, feats, reduce="none")
+        chosen: list[tuple[PoolSegment, PoolSegment]] = []
+        for _ in range(100):
+            if len(chosen) == want:
+                break
+            cand = select_pairs(
+                method,
+                want - len(chosen),
+                self.rng,
+                n_segments=len(pool),
+                member_returns=returns,
+                oversample=self.cfg.oversample,
+            )
+            for a, b in cand.tolist():
+                ka, kb = pool[a].segment_id, pool[b].segment_id
+                if (ka, kb) in self.asked or (kb, ka) in self.asked or len(chosen) == want:
+                    continue
+                self.asked.add((ka, kb))
+                chosen.append((pool[a], pool[b]))
+        return chosen
+
+    def _labelled_index(self, seg: PoolSegment) -> int:
+        try:
+            return self.lab_ids.index(seg.segment_id)
+        except ValueError:
+            self.lab_ids.append(seg.segment_id)
+            self.lab_feats.append(seg.features)
+            return len(self.lab_ids) - 1
+
+    def run_round(
+        self, buffers: Sequence[ReplayBuffer], global_step: int, wall_seconds: float
+    ) -> dict[str, float] | None:
+        """One preference round (module docstring); its metrics, None when the pool gave no
+        new pair (the round is retried at the next step)."""
+        t0 = time.perf_counter()
+        eb, b = buffers
+        if self.phase == "explore":
+            self.phase = "learn"
+            self.next_round = global_step
+            if len(b):
+                b.move_into(eb)  # Algorithm 2: EB <- EB U B (B then stays empty)
+        want = min(self.cfg.labels_per_round, self.cfg.labels - self.labels_used)
+        chosen = self._choose(want) if len(self.recorder.pool) >= 2 else []
+        if not chosen:
+            return None
+        self._scores.clear()
+        queries = []
+        for a, bb in chosen:
+            self._scores[a.segment_id] = a.scores
+            self._scores[bb.segment_id] = bb.scores
+            key = f"q{self.labels_used + len(queries) + 1}"
+            queries.append((key, a, bb))
+        self.source.request([Pair(k, a.segment_id, bb.segment_id) for k, a, bb in queries])
+        new = self.source.poll()
+        self.judgements.extend(new)
+        self.labels_used += len(queries)
+        agg = aggregate(new)
+        for key, a, bb in queries:
+            if key in agg:
+                self.pairs.append((self._labelled_index(a), self._labelled_index(bb)))
+                self.prefs.append(agg[key])
+        self.rounds += 1
+        self.next_round = global_step + self.cfg.round_every
+        metrics: dict[str, float] = {
+            "charts/pref_labels": self.labels_used,
+            "charts/pref_rounds": self.rounds,
+        }
+        if not self.prefs:  # every pair skipped: nothing to fit yet
+            return metrics
+        report = self.learner.fit(
+            np.stack(self.lab_feats),
+            np.asarray(self.pairs, dtype=np.int64),
+            np.asarray(self.prefs, dtype=np.float64),
+            self.rng,
+        )
+        self.fitted = True
+        t1 = time.perf_counter()
+        fn = self.model.as_reward_fn()
+        rows = sum(buf.relabel(fn) for buf in buffers if len(buf))
+        relabel_s = time.perf_counter() - t1
+        self.relabel_seconds += relabel_s
+        metrics.update(
+            {
+                "charts/pref_val_accuracy": report.val_accuracy,
+                "charts/pref_fit_epochs": report.best_epoch,
+                "charts/pref_fit_s": report.seconds,
+                "charts/pref_relabel_s": relabel_s,
+                "charts/pref_relabel_rows": rows,
+                "charts/pref_relabel_share": self.relabel_seconds
+                / max(wall_seconds + time.perf_counter() - t0, 1e-9),
+            }
+        )
+        held = self._heldout_set()
+        if held is not None:
+            r = segment_returns(self.model, held["features"])
+            metrics["charts/pref_spearman"] = spearman(r, held["scores"])
+            metrics["charts/pref_collision_auc"] = collision_auc(r, held["collided"])
+            metrics["charts/pref_accuracy"] = label_accuracy(r, held["pairs"], held["prefs"])
+        return metrics
+
+    # --------------------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "phase": self.phase,
+            "entropy": None if self.entropy is None else self.entropy.state_dict(),
+            "learner": self.learner.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "source": self.source.state_dict(),
+            "recorder": self.recorder.state_dict(),
+            "fitted": self.fitted,
+            "labels_used": self.labels_used,
+            "rounds": self.rounds,
+            "next_round": self.next_round,
+            "asked": sorted(self.asked),
+            "judgements": [asdict(j) for j in self.judgements],
+            "lab_ids": list(self.lab_ids),
+            "lab_feats": np.stack(self.lab_feats) if self.lab_feats else None,
+            "pairs": list(self.pairs),
+            "prefs": list(self.prefs),
+            "relabel_seconds": self.relabel_seconds,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.phase = state["phase"]
+        if self.entropy is not None:
+            self.entropy.load_state_dict(state["entropy"])
+        self.learner.load_state_dict(state["learner"])
+        self.rng.bit_generator.state = state["rng"]
+        self.source.load_state_dict(state["source"])
+        self.recorder.load_state_dict(state["recorder"])
+        self.fitted = bool(state["fitted"])
+        self.labels_used = int(state["labels_used"])
+        self.rounds = int(state["rounds"])
+        self.next_round = state["next_round"]
+        self.asked = {tuple(p) for p in state["asked"]}
+        self.judgements = [Judgement(**j) for j in state["judgements"]]
+        self.lab_ids = list(state["lab_ids"])
+        self.lab_feats = [] if state["lab_feats"] is None else list(state["lab_feats"])
+        self.pairs = [tuple(p) for p in state["pairs"]]
+        self.prefs = list(state["prefs"])
+        self.relabel_seconds = float(state["relabel_seconds"])
