@@ -532,17 +532,6 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             state_before = envs.full_state() if preference else None
             next_obs, rewards, terminated, truncated, info = envs.step(actions)
             live = ~pending
-            if preference:  # the rater view of the episodes being collected
-                reward.recorder.observe(
-                    state_before,
-                    actions,
-                    rewards,
-                    info,
-                    spec.flatten(obs),
-                    live,
-                    terminated | truncated,
-                    loop.episode_offset + loop.ep_index,
-                )
 
             # --- store each live world's transition in its episode's buffer
             flat, flat_next = spec.flatten(obs), spec.flatten(next_obs)
@@ -566,6 +555,17 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                         truncated,
                         info,
                     )
+            if preference:  # the rater view of the episodes being collected
+                reward.recorder.observe(
+                    state_before,
+                    actions,
+                    rewards,
+                    info,
+                    flat,
+                    live,
+                    terminated | truncated,
+                    loop.episode_offset + loop.ep_index,
+                )
             loop.global_step += int(live.sum())
             loop.ep_return[live] += rewards[live]
             loop.ep_length[live] += 1
@@ -666,6 +666,15 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             "final_eval": last_eval,
             "best_eval": best_eval,
         }
+        if preference:
+            summary["preference"] = {
+                "labels_used": reward.labels_used,
+                "pairs_labelled": len(reward.prefs),
+                "rounds": reward.rounds,
+                "last_round": {
+                    k.removeprefix("charts/"): v for k, v in reward.last_metrics.items()
+                },
+            }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     finally:
         bar.close()

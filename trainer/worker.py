@@ -23,8 +23,11 @@ parent is gone, so a worker killed with ``kill -9`` leaves no orphan training, a
 checkpoint the child writes then is where the next worker resumes once the lease has run
 out.
 
-Job kinds: ``sac`` (the job's ``config`` is :class:`trainer.config.TrainConfig` fields;
-``out`` is set by the worker). The preference-learning kinds come with the FAPL/APL loops.
+Job kinds: ``sac``, ``fapl`` and ``apl`` (the job's ``config`` is
+:class:`trainer.config.TrainConfig` fields; ``out`` is set by the worker, ``algo`` is the
+kind: a config naming another algo fails the job). FAPL / APL jobs label with the
+in-process synthetic rater (``rater`` "synthetic") until the labelling service is a
+judgement source.
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ from typing import Any
 __all__ = ["KINDS", "register", "run_job", "work"]
 
 #: Job kinds a worker can run.
-KINDS = ("sac",)
+KINDS = ("sac", "fapl", "apl")
 _PROGRESS = re.compile(r"episodes?\s+(\d+)\s*/\s*(\d+)")
 
 
@@ -215,6 +218,8 @@ CURVES = {
     "charts/eval_success_rate": "success_rate",
     "charts/eval_discomfort_frequency": "discomfort_frequency",
     "charts/eval_collision_rate": "collision_rate",
+    "charts/pref_labels": "labels_used",
+    "charts/pref_val_accuracy": "reward_model_accuracy",
 }
 
 
@@ -279,8 +284,13 @@ def run_job(
     out = (runs_dir / f"job-{job.id}").resolve()
     from trainer.config import TrainConfig
 
+    if job.config.get("algo", job.kind) != job.kind:
+        message = f"bad config: algo {job.config['algo']!r} in a job of kind {job.kind!r}"
+        api.report_status(job, "failed", message)
+        _say(f"job {job.id}: failed, {message}")
+        return "failed"
     try:  # a bad config fails the job with the field's name, before any child starts
-        TrainConfig.from_dict({**job.config, "out": str(out)})
+        TrainConfig.from_dict({**job.config, "algo": job.kind, "out": str(out)})
     except (TypeError, ValueError) as exc:
         api.report_status(job, "failed", f"bad config: {exc}")
         _say(f"job {job.id}: failed, bad config: {exc}")
@@ -288,7 +298,8 @@ def run_job(
     out.mkdir(parents=True, exist_ok=True)
     spec = out / "job.json"
     resume = (out / "checkpoint").exists()
-    spec.write_text(json.dumps({"config": {**job.config, "out": str(out)}, "resume": resume}))
+    config = {**job.config, "algo": job.kind, "out": str(out)}
+    spec.write_text(json.dumps({"config": config, "resume": resume}))
     how = "resuming from its checkpoint" if resume else "starting"
     _say(f"job {job.id} ({job.kind}, attempt {job.attempt}): {how} in {out}")
     # The child writes to a log file in its run directory, not to a pipe: a pipe whose

@@ -29,8 +29,8 @@ CURVES = {
     "labels_used": "labels used",
 }
 #: What `fapl worker` runs today (trainer.worker.KINDS; web never imports trainer, a test
-#: keeps the two equal). FAPL / APL come with the preference-learning loops.
-JOB_KINDS = ("sac",)
+#: keeps the two equal).
+JOB_KINDS = ("sac", "fapl", "apl")
 
 
 def _cell(value) -> str:
@@ -166,15 +166,18 @@ class RunsTab(_Refreshing):
                         plot.data = (np.asarray(xs, float), np.asarray(ys, float))
 
     def _launch(self) -> None:
+        kind = self.kind.value
         config = {
-            "algo": "sac",
-            "reward": self.reward.value,
+            "algo": kind,
             "preset": self.preset.value,
             "humans": int(self.humans.value),
             "episodes": int(self.episodes.value),
-            "demos": int(self.demos.value),
             "seed": int(self.seed.value),
         }
+        if kind == "sac":  # FAPL / APL learn their reward
+            config["reward"] = self.reward.value
+        if kind != "apl":  # APL starts without demonstrations
+            config["demos"] = int(self.demos.value)
         try:
             job = self.api.create_job(self.kind.value, config)
         except (ApiError, ApiUnreachable) as exc:

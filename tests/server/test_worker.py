@@ -91,6 +91,47 @@ def test_a_worker_runs_a_queued_job_to_done_and_fails_a_bad_one(service, tmp_pat
     assert proc.returncode == 0 and "no job waiting" in out
 
 
+TINY_APL = {
+    "humans": 2,
+    "episodes": 6,
+    "num_envs": 2,
+    "learning_starts": 64,
+    "buffer_capacity": 5_000,
+    "batch_size": 32,
+    "updates_per_step": 0.25,
+    "eval_every": 0,
+    "tensorboard": False,
+    "sac": {"hidden_sizes": [32, 32]},
+    "labels": 10,
+    "labels_per_round": 5,
+    "round_every": 100,
+    "segment_length": 10,
+    "reward_hidden": 16,
+    "reward_epochs": 5,
+    "heldout_segments": 0,
+}
+
+
+def test_a_worker_runs_an_apl_job_and_fails_one_naming_another_algo(service, tmp_path):
+    s, c, token_file = service
+    good = c.post(f"{V}/jobs", json={"kind": "apl", "config": TINY_APL}).json()
+    bad = c.post(f"{V}/jobs", json={"kind": "fapl", "config": {**TINY, "algo": "sac"}}).json()
+    runs = tmp_path / "runs"
+    for _ in range(2):
+        proc = worker(s.base_url, token_file, runs, "--once")
+        out, _ = proc.communicate(timeout=240)
+        assert proc.returncode == 0, out
+    job = c.get(f"{V}/jobs/{good['id']}").json()
+    assert job["status"] == "done", (job, out)
+    config = (runs / f"job-{good['id']}" / "config.json").read_text()
+    assert '"algo": "apl"' in config and '"reward": "learnt"' in config
+    points = c.get(f"{V}/runs/{good['id']}/metrics").json()["points"]
+    labels = [p["value"] for p in points if p["name"] == "labels_used"]
+    assert labels == [5.0, 10.0], points
+    failed = c.get(f"{V}/jobs/{bad['id']}").json()
+    assert failed["status"] == "failed" and "algo 'sac'" in failed["message"], failed
+
+
 def test_the_ui_offers_the_job_kinds_workers_run():
     from trainer.worker import KINDS
     from web.operator import JOB_KINDS

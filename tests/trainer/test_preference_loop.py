@@ -113,6 +113,11 @@ def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
     feats = np.concatenate([eb["obs"][rows], eb["actions"][rows]], axis=1)
     np.testing.assert_array_equal(reward.lab_feats[0], feats)
     assert result.num_updates > 0
+    import json
+
+    summary = json.loads((tmp_path / "fapl" / "summary.json").read_text())["preference"]
+    assert (summary["labels_used"], summary["rounds"]) == (30, 3)
+    assert summary["last_round"]["pref_spearman"] == rounds["charts/pref_spearman"][-1]
 
 
 def test_a_tiny_apl_run_starts_from_a_random_policy_and_waits_for_the_first_fit(tmp_path):

@@ -217,6 +217,7 @@ class PreferenceReward:
         self.pairs: list[tuple[int, int]] = []
         self.prefs: list[float] = []
         self.relabel_seconds = 0.0
+        self.last_metrics: dict[str, float] = {}  # the latest round's (summary.json)
         self._heldout_seed = seeds["heldout"]
         self._heldout: dict[str, np.ndarray] | None = None
 
@@ -363,6 +364,7 @@ class PreferenceReward:
             "charts/pref_rounds": self.rounds,
         }
         if not self.prefs:  # every pair skipped: nothing to fit yet
+            self.last_metrics = metrics
             return metrics
         report = self.learner.fit(
             np.stack(self.lab_feats),
@@ -393,6 +395,7 @@ class PreferenceReward:
             metrics["charts/pref_spearman"] = spearman(r, held["scores"])
             metrics["charts/pref_collision_auc"] = collision_auc(r, held["collided"])
             metrics["charts/pref_accuracy"] = label_accuracy(r, held["pairs"], held["prefs"])
+        self.last_metrics = metrics
         return metrics
 
     # --------------------------------------------------------------------- persistence
@@ -415,6 +418,7 @@ class PreferenceReward:
             "pairs": list(self.pairs),
             "prefs": list(self.prefs),
             "relabel_seconds": self.relabel_seconds,
+            "last_metrics": dict(self.last_metrics),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -436,3 +440,4 @@ class PreferenceReward:
         self.pairs = [tuple(p) for p in state["pairs"]]
         self.prefs = list(state["prefs"])
         self.relabel_seconds = float(state["relabel_seconds"])
+        self.last_metrics = dict(state["last_metrics"])
