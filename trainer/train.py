@@ -382,6 +382,8 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                 f"({time.perf_counter() - t_demos:.1f} s)"
             )
         reward.prepare([eb, b])
+        if preference:
+            reward.add_demonstrations(demos)
         logger = MetricLogger(out, tensorboard=cfg.tensorboard)
         obs, _ = envs.reset()
         loop = LoopState(rng=np.random.default_rng(seeds["loop"]), episode_offset=len(demos))

@@ -112,6 +112,15 @@ def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
     rows = rows[np.argsort(eb["step"][rows])][start : start + cfg.segment_length]
     feats = np.concatenate([eb["obs"][rows], eb["actions"][rows]], axis=1)
     np.testing.assert_array_equal(reward.lab_feats[0], feats)
+    # the demonstrations' segments stay candidates, their inputs the demonstrations' rows
+    assert reward.recorder.fixed
+    for seg in reward.recorder.fixed:
+        episode, start = (int(x) for x in seg.segment_id[2:].split("/"))
+        rows = np.flatnonzero(eb["episode"] == episode)
+        assert (eb["source"][rows] == Source.EXPERT).all()
+        rows = rows[np.argsort(eb["step"][rows])][start : start + cfg.segment_length]
+        feats = np.concatenate([eb["obs"][rows], eb["actions"][rows]], axis=1)
+        np.testing.assert_array_equal(seg.features, feats)
     assert result.num_updates > 0
     import json
 

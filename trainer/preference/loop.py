@@ -30,9 +30,11 @@
   (:func:`envsim.demonstration.records_of_step`) are seen through their rater view (every
   human, in the field of view or not) and scored
   (:func:`~trainer.preference.score.step_scores`); the pool keeps the ``segment_pool`` most
-  recent segments as (id, model inputs, per-step scores, collided). Its limit: candidates
-  come only from episodes that finished in the last ``segment_pool`` segments (not from
-  all of EB, nor from demonstrations), and episodes shorter than a segment give none.
+  recent segments as (id, model inputs, per-step scores, collided); the demonstrations'
+  segments (their records are the demonstrations themselves) are candidates throughout,
+  as the paper has raters judge demonstrations too. Its limit: the other candidates come
+  only from episodes that finished in the last ``segment_pool`` segments (not from all of
+  EB), and episodes shorter than a segment give none.
   The model inputs of a segment are exactly the rows its transitions have in the buffers,
   so the relabelled reward is the one the fit saw.
 
@@ -105,6 +107,7 @@ class SegmentRecorder:
         self.fov = fov
         self.steps: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
         self.pool: deque[PoolSegment] = deque(maxlen=capacity)
+        self.fixed: list[PoolSegment] = []  # demonstrations' segments: always candidates
         self.cut = 0  # segments cut so far
 
     def observe(
@@ -127,31 +130,49 @@ class SegmentRecorder:
                 self._finish(int(i), int(episodes[i]))
                 self.steps[i] = []
 
+    def candidates(self) -> list[PoolSegment]:
+        """The segments queries are chosen from: the demonstrations', then the recent ones."""
+        return [*self.fixed, *self.pool]
+
+    def _segment(self, episode: int, start: int, records: Sequence[Any], features) -> PoolSegment:
+        scores = step_scores([rec.rater_view(self.fov) for rec in records])
+        collided = any(rec.events.collision for rec in records)
+        return PoolSegment(f"ep{episode}/{start}", features.astype(np.float32), scores, collided)
+
     def _finish(self, i: int, episode: int) -> None:
         steps = self.steps[i]
         for start in cut_windows(len(steps), self.length):
             window = steps[start : start + self.length]
             records = [records_of_step(st, i, a[i], r[i], inf) for st, a, r, inf, _, _ in window]
-            scores = step_scores([rec.rater_view(self.fov) for rec in records])
             features = np.concatenate(
                 [np.stack([w[4] for w in window]), np.stack([w[5] for w in window])], axis=1
-            ).astype(np.float32)
-            self.pool.append(
-                PoolSegment(
-                    f"ep{episode}/{start}",
-                    features,
-                    scores,
-                    any(rec.events.collision for rec in records),
-                )
+            )
+            self.pool.append(self._segment(episode, start, records, features))
+            self.cut += 1
+
+    def add_episode(self, episode: int, records: Sequence[Any], features: np.ndarray) -> None:
+        """A stored episode (a demonstration) whose segments stay candidates: ``records``
+        its step records, ``features`` (T, D + 2) its buffer rows' inputs (T <= len(records))."""
+        n = len(features)
+        for start in cut_windows(n, self.length):
+            stop = start + self.length
+            self.fixed.append(
+                self._segment(episode, start, records[start:stop], features[start:stop])
             )
             self.cut += 1
 
     def state_dict(self) -> dict[str, Any]:
-        return {"steps": [list(s) for s in self.steps], "pool": list(self.pool), "cut": self.cut}
+        return {
+            "steps": [list(s) for s in self.steps],
+            "pool": list(self.pool),
+            "fixed": list(self.fixed),
+            "cut": self.cut,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.steps = [list(s) for s in state["steps"]]
         self.pool = deque(state["pool"], maxlen=self.pool.maxlen)
+        self.fixed = list(state["fixed"])
         self.cut = int(state["cut"])
 
 
@@ -238,6 +259,17 @@ class PreferenceReward:
     def prepare(self, buffers: Sequence[ReplayBuffer]) -> None:
         """Nothing to label before the first fit."""
 
+    def add_demonstrations(self, demos: Sequence[Any]) -> None:
+        """Make the demonstrations' segments permanent query candidates (the paper has the
+        raters judge demonstrations too); demonstration k is buffer episode k, its inputs
+        the rows :func:`trainer.hybrid.store_demonstrations` stored."""
+        from trainer.demos import to_transitions
+
+        for k, demo in enumerate(demos):
+            tr = to_transitions([demo], self.spec)
+            features = np.concatenate([tr.obs, tr.actions], axis=1)
+            self.recorder.add_episode(k, demo.steps, features)
+
     def label(self, obs, actions, next_obs, **events: Any) -> np.ndarray | None:
         if self.phase == "explore" or not self.fitted:
             return None
@@ -258,7 +290,7 @@ class PreferenceReward:
             return False
         if self.phase == "explore":
             return episodes_done >= self.cfg.exploration_episodes
-        return global_step >= self.next_round and len(self.recorder.pool) >= 2
+        return global_step >= self.next_round and len(self.recorder.candidates()) >= 2
 
     def _heldout_set(self) -> dict[str, np.ndarray] | None:
         cfg = self.cfg
@@ -291,7 +323,7 @@ class PreferenceReward:
         return self._heldout
 
     def _choose(self, want: int) -> list[tuple[PoolSegment, PoolSegment]]:
-        pool = list(self.recorder.pool)
+        pool = self.recorder.candidates()
         method = self.cfg.selection if self.fitted else "uniform"
         returns = None
         if method != "uniform":
@@ -338,7 +370,7 @@ class PreferenceReward:
             if len(b):
                 b.move_into(eb)  # Algorithm 2: EB <- EB U B (B then stays empty)
         want = min(self.cfg.labels_per_round, self.cfg.labels - self.labels_used)
-        chosen = self._choose(want) if len(self.recorder.pool) >= 2 else []
+        chosen = self._choose(want) if len(self.recorder.candidates()) >= 2 else []
         if not chosen:
             return None
         self._scores.clear()
