@@ -356,6 +356,7 @@ class LocalWorker:
         self.command = [
             sys.executable, "-m", "fapl", "worker", "--url", api_url,
             "--token-file", str(token_file), "--runs-dir", str(root / "jobs"),
+            "--exit-with-parent",
         ]  # fmt: skip
         self.log_path = root / "worker.log"
         self._stop = threading.Event()
@@ -428,7 +429,7 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
                 raters = subprocess.Popen(
                     [sys.executable, "-m", "fapl", "rate", "--synthetic", str(args.synthetic),
                      "--url", f"http://{args.host}:{api_port}", "--token-file", str(admin_file),
-                     "--seed", str(args.seed)],
+                     "--seed", str(args.seed), "--exit-with-parent"],
                     stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                     start_new_session=True,
                 )  # fmt: skip

@@ -99,6 +99,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--once", action="store_true", help="exit after one job, or at once when none is waiting"
     )
     p.add_argument("--child", type=Path, default=None, help=argparse.SUPPRESS)
+    # fapl run's local worker: stop (with the job's checkpoint) when fapl run is gone
+    p.add_argument("--exit-with-parent", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(handler=_handle)
 
 
@@ -128,6 +130,10 @@ def _handle(args: argparse.Namespace) -> int:
         print("fapl worker: --heartbeat must be > 0 and below --lease", file=sys.stderr)
         return 2
     name = args.name or f"{socket.gethostname()}:{os.getpid()}"
+    if args.exit_with_parent:
+        from fapl.process import exit_with_parent
+
+        exit_with_parent()
     with ApiClient(args.url, token) as api:
         return work(
             api,
@@ -193,23 +199,6 @@ def work(
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-
-
-def _stop_when_orphaned(poll_s: float = 0.5) -> None:
-    """In the child: SIGTERM this process once, when the worker that started it is gone.
-
-    Polling the parent id, not ``PR_SET_PDEATHSIG``: that signal comes again each time the
-    child is handed to another thread of a dying multi-threaded parent, and a second
-    SIGTERM makes training stop at once, without its checkpoint.
-    """
-    parent = os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(poll_s)
-        os.kill(os.getpid(), signal.SIGTERM)
-
-    threading.Thread(target=watch, name="orphan-watch", daemon=True).start()
 
 
 #: metrics.csv keys the worker reports to the service as the run's learning curves
@@ -392,10 +381,11 @@ def run_job(
 
 def _child(spec_path: Path) -> int:
     """The training process of one job (see the module docstring)."""
+    from fapl.process import exit_with_parent
     from trainer.config import TrainConfig
     from trainer.train import train
 
-    _stop_when_orphaned()
+    exit_with_parent()  # a worker killed with -9: this child checkpoints and stops
     spec = json.loads(spec_path.read_text())
     cfg = TrainConfig.from_dict(spec["config"])
     result = train(cfg, resume=bool(spec["resume"]))

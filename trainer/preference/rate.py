@@ -80,6 +80,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--wait", type=float, default=60.0, help="seconds to wait for the service to answer (60)"
     )
     p.add_argument("--think-ms", type=int, default=0, help="pause before each answer, ms (0: none)")
+    # started by fapl run: stop every rater when fapl run is gone
+    p.add_argument("--exit-with-parent", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(handler=_handle)
 
 
@@ -158,6 +160,10 @@ def rate_loop(cfg: RaterProcessConfig, api: Any | None = None) -> int:
 
 
 def _child(cfg: RaterProcessConfig, results: Any) -> None:  # pragma: no cover - subprocess
+    from fapl.process import exit_with_parent
+
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops like Ctrl-C
+    exit_with_parent()  # fapl rate killed with -9: no rater labels on alone
     try:
         results.put((cfg.name, rate_loop(cfg)))
     except KeyboardInterrupt:  # stopped mid-pair: what it stored is in the service
@@ -234,6 +240,10 @@ def _handle(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, interrupted)
+    if args.exit_with_parent:
+        from fapl.process import exit_with_parent
+
+        exit_with_parent()
     try:  # a Ctrl-C while the raters start must stop those already started too
         for proc in procs:
             proc.start()
