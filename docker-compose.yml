@@ -97,6 +97,8 @@ services:
     command: ["fapl", "worker", "--url", "http://server:8000", "--runs-dir", "/data/runs"]
     environment:
       FAPL_TOKEN: ${FAPL_WORKER_TOKEN:?set FAPL_WORKER_TOKEN to an operator token}
+      # FAPL / APL jobs labelled by the service's raters publish their pairs here
+      FAPL_STORE_DIR: /data/store
     volumes:
       - store:/data/store
       - runs:/data/runs

@@ -15,8 +15,14 @@ One command that leaves a newcomer with a working service to look at and label:
    (``<dir>/run-demo/episode.gif``: a name of its own, so that it never replaces what
    ``fapl demo --out <dir>/demo`` wrote);
 5. on first use, creates a rater account (its token in ``<dir>/rater-token``);
-6. starts the web UI (``fapl web``, on ``--ui-port``) and ``fapl serve`` on those defaults,
-   and prints two links into the UI: the rater's invite link and the admin's.
+6. on first use, queues a small demo FAPL job (:data:`DEMO_JOB`) labelled by the service's
+   raters: the local worker runs it, and once its demonstrations and curious exploration
+   are done (a few minutes) its pairs join the demo pairs in the raters' queue, and every
+   round of judgements refits its reward (``--no-demo-job`` leaves it out);
+7. starts the web UI (``fapl web``, on ``--ui-port``), a trainer worker (``fapl worker``)
+   and ``fapl serve`` on those defaults, and prints two links into the UI: the rater's
+   invite link and the admin's. ``--synthetic N`` adds N synthetic raters, so the loop
+   learns with nobody at the keyboard.
 
 Every step is idempotent: running it again reuses the database, the store, the pairs and
 the animation, and only serves.
@@ -40,6 +46,24 @@ SEGMENT_LENGTH = 35  # the paper's segment length (about 9 s at dt = 0.25 s)
 DEMO_POLICIES = ("orca", "straight")
 # Where `fapl run` writes its own animation, apart from `fapl demo --out <dir>/demo`.
 RUN_DEMO_DIR = "run-demo"
+#: The demo FAPL job ``fapl run`` queues on first use (trainer.config.TrainConfig fields):
+#: the paper's method at a demo's size -- 20 scripted demonstrations, 40 episodes of curious
+#: exploration, then rounds of 10 pairs for the service's raters (one judgement each; a
+#: round closes when all are judged or after 5 minutes with at least one) until 200 labels.
+DEMO_JOB = {
+    "algo": "fapl",
+    "rater": "service",
+    "demos": 20,
+    "exploration_episodes": 40,
+    "temporary_episodes": 10,
+    "episodes": 1_000,
+    "labels": 200,
+    "labels_per_round": 10,
+    "round_every": 2_000,
+    "round_timeout": 300.0,
+    "eval_every": 100,
+    "eval_episodes": 20,
+}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -80,6 +104,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--no-worker",
         action="store_true",
         help="do not start the local trainer worker that runs the jobs operators launch",
+    )
+    p.add_argument(
+        "--no-demo-job",
+        action="store_true",
+        help="do not queue the demo FAPL job on first use",
+    )
+    p.add_argument(
+        "--demo-job-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a JSON object of TrainConfig fields that change the demo job's (e.g. a "
+        'smaller one: {"episodes": 60})',
     )
     p.add_argument(
         "--no-serve", action="store_true", help="prepare everything, print how to serve, exit"
@@ -280,6 +317,10 @@ def _run(args: argparse.Namespace) -> int:
             )
         else:
             _say(f"{n_queries} pairs already registered in {db_path}")
+        if not (args.no_demo_job or args.no_worker or args.no_ui or args.no_serve):
+            status = _queue_demo_job(db, admin_id, args)
+            if status:
+                return status
     finally:
         db.dispose()
     demo_dir = root / RUN_DEMO_DIR
@@ -309,6 +350,51 @@ def _run(args: argparse.Namespace) -> int:
         )
         return fapl_main(serve)
     return _serve_with_ui(args, serve, db_url, token_file, root / "rater-token")
+
+
+def _queue_demo_job(db, admin_id: int, args: argparse.Namespace) -> int:
+    """Queue :data:`DEMO_JOB` (changed by ``--demo-job-config``) if this database has never
+    had a job; returns an exit status (2: a bad ``--demo-job-config``)."""
+    import json
+    from datetime import UTC, datetime
+
+    from sqlalchemy import func, select
+
+    from server.db.models import Run
+    from server.jobs import create_job
+    from trainer.config import TrainConfig
+
+    config = {**DEMO_JOB, "humans": args.humans, "seed": args.seed}
+    if args.demo_job_config is not None:
+        try:
+            changes = json.loads(args.demo_job_config.read_text())
+        except (OSError, ValueError) as exc:
+            print(f"fapl run: --demo-job-config: {exc}", file=sys.stderr)
+            return 2
+        if not isinstance(changes, dict):
+            print("fapl run: --demo-job-config: expected a JSON object", file=sys.stderr)
+            return 2
+        config.update(changes)
+    try:  # as the worker will build it (it fills in where the service is)
+        TrainConfig.from_dict(
+            {**config, "service_url": "http://x", "service_run": 1, "service_store": "x"}
+        )
+    except (TypeError, ValueError) as exc:
+        print(f"fapl run: the demo job's config: {exc}", file=sys.stderr)
+        return 2
+    with db.read() as session:
+        if session.scalar(select(func.count()).select_from(Run)):
+            return 0
+    with db.write() as session:
+        run = create_job(session, "fapl", config, actor_id=admin_id, now=datetime.now(UTC))
+        job_id = run.id
+    _say(
+        f"queued the demo FAPL job {job_id}: {config['demos']} demonstrations, "
+        f"{config['exploration_episodes']} episodes of curious exploration, then rounds of "
+        f"{config['labels_per_round']} pairs for the raters (up to {config['labels']} labels); "
+        "the Runs tab of the admin link shows its progress"
+    )
+    return 0
 
 
 def _free_port(host: str) -> int:
@@ -355,8 +441,8 @@ class LocalWorker:
     def __init__(self, api_url: str, token_file: Path, root: Path) -> None:
         self.command = [
             sys.executable, "-m", "fapl", "worker", "--url", api_url,
-            "--token-file", str(token_file), "--runs-dir", str(root / "jobs"),
-            "--exit-with-parent",
+            "--token-file", str(token_file), "--store", str(root / "store"),
+            "--exit-with-parent", "--runs-dir", str(root / "jobs"),
         ]  # fmt: skip
         self.log_path = root / "worker.log"
         self._stop = threading.Event()

@@ -64,6 +64,13 @@ _TOP = (
     "rater_gamma",
     "rater_mistake",
     "rater_tie",
+    "service_url",
+    "service_run",
+    "service_store",
+    "raters_per_pair",
+    "round_timeout",
+    "round_min_labels",
+    "poll_every",
     "reward_members",
     "reward_hidden",
     "reward_epochs",
@@ -89,8 +96,9 @@ stopping and resuming:
   written every --checkpoint-minutes (5) and every --checkpoint-every episodes (1000), and
   at the end. `fapl train --resume DIR` continues from the checkpoint and gives the same
   result, bit for bit, as a run that never stopped; with it only --episodes (to extend
-  the run), --checkpoint-minutes, --checkpoint-every, --progress-every, --no-progress and
-  --no-tensorboard may be given.
+  the run), --checkpoint-minutes, --checkpoint-every, --progress-every, --no-progress,
+  --no-tensorboard and, for --rater service, where the service is (--service-url,
+  --service-store) and --poll-every may be given.
 
 progress:
   on a terminal a bar on stderr; otherwise (a log file, a job runner) a summary line every
@@ -215,7 +223,47 @@ def register(subparsers: Any) -> None:
         "--selection", help="query selection: disagreement | uniform | entropy (disagreement)"
     )
     g.add_argument("--oversample", type=int, help="candidate pairs drawn per query kept (10)")
-    g.add_argument("--rater", help="judgement source: synthetic (synthetic)")
+    g.add_argument(
+        "--rater",
+        help="judgement source: synthetic | service (the labelling service's raters, with "
+        "the operator token in FAPL_TOKEN) (synthetic)",
+    )
+    g.add_argument("--service-url", dest="service_url", help="--rater service: the service's URL")
+    g.add_argument(
+        "--service-run",
+        dest="service_run",
+        type=int,
+        help="--rater service: the run (job id) its pairs and judgements belong to",
+    )
+    g.add_argument(
+        "--service-store",
+        dest="service_store",
+        help="--rater service: the segment store directory the service replays from",
+    )
+    g.add_argument(
+        "--raters-per-pair",
+        dest="raters_per_pair",
+        type=int,
+        help="--rater service: judgements each pair needs, averaged (1)",
+    )
+    g.add_argument(
+        "--round-timeout",
+        dest="round_timeout",
+        type=float,
+        help="--rater service: seconds before a round closes with the pairs answered (600)",
+    )
+    g.add_argument(
+        "--round-min-labels",
+        dest="round_min_labels",
+        type=int,
+        help="--rater service: answered pairs a timed-out round needs to close (1)",
+    )
+    g.add_argument(
+        "--poll-every",
+        dest="poll_every",
+        type=float,
+        help="--rater service: seconds between polls for judgements (2)",
+    )
     g.add_argument(
         "--rater-beta", dest="rater_beta", type=float, help="rater rationality, inf: exact (inf)"
     )

@@ -33,8 +33,10 @@ REWARDS = ("handcrafted", "entropy", "learnt")
 ALGOS = ("sac", "fapl", "apl")
 #: ``--selection`` choices (trainer.preference.selection).
 SELECTIONS = ("uniform", "disagreement", "entropy")
-#: ``--rater`` choices: the in-process synthetic rater (trainer.preference.synthetic).
-RATERS = ("synthetic",)
+#: ``--rater`` choices: the in-process synthetic rater (trainer.preference.synthetic), or
+#: the labelling service -- people, or ``fapl rate`` -- through its HTTP API
+#: (trainer.preference.service).
+RATERS = ("synthetic", "service")
 #: Scenario presets of envsim.
 PRESETS = ("fapl", "crowdnav")
 #: Fields that may differ between a checkpoint and the run resuming it: the length of the
@@ -49,6 +51,11 @@ RESUMABLE_FIELDS = frozenset(
         "progress",
         "progress_every",
         "tensorboard",
+        # where the labelling service is (a takeover worker may reach another replica)
+        # and how often it is asked; the judgements themselves are in the checkpoint
+        "service_url",
+        "service_store",
+        "poll_every",
     }
 )
 #: Values that reproduce an older trainer's behaviour for fields its config.json lacks
@@ -143,7 +150,25 @@ class TrainConfig:
     """Candidate pairs drawn per query kept (the selection's pool factor)."""
     rater: str = "synthetic"
     """Judgement source: "synthetic" (an in-process B-Pref rater on the ground-truth social
-    score of the rater view, trainer.preference)."""
+    score of the rater view, trainer.preference) or "service" (the labelling service's
+    raters, through its HTTP API with the operator token in the environment variable
+    FAPL_TOKEN: ``service_url``, ``service_run`` and ``service_store`` say where; a
+    ``fapl worker`` fills them in for its jobs)."""
+    service_url: str | None = None
+    """rater "service": the service's base URL (e.g. http://127.0.0.1:8000)."""
+    service_run: int | None = None
+    """rater "service": the run (job id) the segments, queries and judgements belong to."""
+    service_store: str | None = None
+    """rater "service": the segment-store directory the service replays segments from."""
+    raters_per_pair: int = 1
+    """rater "service": judgements each pair needs (K raters; averaged)."""
+    round_timeout: float = 600.0
+    """rater "service": seconds after which a round closes with the pairs answered so far
+    (at least ``round_min_labels``; the rest are withdrawn). Until then training goes on."""
+    round_min_labels: int = 1
+    """rater "service": pairs that must have a judgement before a timed-out round closes."""
+    poll_every: float = 2.0
+    """rater "service": seconds between polls of the service for new judgements."""
     rater_beta: float = math.inf
     """Synthetic rater's rationality beta (inf: deterministic)."""
     rater_gamma: float = 1.0
@@ -267,8 +292,36 @@ class TrainConfig:
             ("reward_hidden", 1),
             ("reward_epochs", 1),
             ("heldout_segments", 0),
+            ("raters_per_pair", 1),
+            ("round_min_labels", 1),
         ):
             integer(name, minimum)
+        for name in ("round_timeout", "poll_every"):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not math.isfinite(v)
+                or v < 0
+            ):
+                raise fail(name, "a finite number >= 0")
+        if self.rater == "service":
+            if preference:
+                for name in ("service_url", "service_store"):
+                    v = getattr(self, name)
+                    if not isinstance(v, str) or not v:
+                        raise ValueError(
+                            f"TrainConfig.{name} must be given with rater 'service' (a fapl worker "
+                            f"sets it for its jobs), got {v!r}"
+                        )
+                integer("service_run", 1)
+        else:
+            for name in ("service_url", "service_run", "service_store"):
+                if getattr(self, name) is not None:
+                    raise ValueError(
+                        f"TrainConfig.{name} is for rater 'service' only, got {getattr(self, name)!r} "
+                        f"with rater {self.rater!r}"
+                    )
         for name, ok, expected in (
             ("rater_beta", lambda v: v > 0, "a number > 0 (inf: deterministic)"),
             ("rater_gamma", lambda v: 0 < v <= 1, "a number in (0, 1]"),

@@ -472,14 +472,31 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             f"({time.perf_counter() - t_eval:.1f} s{note})"
         )
 
+    waiting_said = [0.0]  # when the last "waiting for judgements" line was shown
+
     def preference_round() -> None:
         explored = reward.phase == "explore"
-        metrics = reward.run_round([eb, b], loop.global_step, time.perf_counter() - t0)
-        if explored:
+        if reward.waiting:
+            metrics = reward.collect([eb, b], loop.global_step, time.perf_counter() - t0)
+        else:
+            metrics = reward.run_round([eb, b], loop.global_step, time.perf_counter() - t0)
+            if metrics is None and reward.waiting:
+                waiting_said[0] = time.monotonic()
+                bar.announce(
+                    f"preference round {reward.rounds + 1}: asked {len(reward.pending)} pairs "
+                    f"({reward.labels_used}/{cfg.labels} labels), each for "
+                    f"{cfg.raters_per_pair} rater{'s' * (cfg.raters_per_pair != 1)}; training "
+                    f"goes on while they are judged"
+                )
+        if explored and reward.phase != "explore":
             bar.announce(
                 f"curious exploration done at episode {loop.episodes_done}: B moved into EB "
                 f"({len(eb)} transitions); SAC continues on the learnt reward"
             )
+        if metrics is None and reward.waiting and time.monotonic() - waiting_said[0] >= 60:
+            waiting_said[0] = time.monotonic()
+            problem = f" (the service: {reward.service_error})" if reward.service_error else ""
+            bar.announce(reward.waiting_line() + problem)
         if metrics is None:
             return
         logger.log_dict(metrics, loop.global_step)
@@ -599,7 +616,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             obs = next_obs
 
             # --- preference round (FAPL / APL): query, refit the reward, relabel EB and B
-            if preference and reward.due(loop.global_step, loop.episodes_done):
+            if preference and (reward.waiting or reward.due(loop.global_step, loop.episodes_done)):
                 preference_round()
 
             # --- SAC updates: updates_per_step per collected transition
@@ -654,6 +671,8 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             ):
                 checkpoint()
 
+        if preference:
+            reward.finish()  # withdraw a round still waiting: the run will not read it
         final = checkpoint()
         if stop.signum is not None:  # came during the last step's checkpoint: stop here too
             raise TrainingInterrupted(stop.signum, final)

@@ -26,8 +26,12 @@ out.
 Job kinds: ``sac``, ``fapl`` and ``apl`` (the job's ``config`` is
 :class:`trainer.config.TrainConfig` fields; ``out`` is set by the worker, ``algo`` is the
 kind: a config naming another algo fails the job). FAPL / APL jobs label with the
-in-process synthetic rater (``rater`` "synthetic") until the labelling service is a
-judgement source.
+in-process synthetic rater (``rater`` "synthetic", the default) or with the service's
+raters (``rater`` "service": people in the browser, or ``fapl rate``): the worker then
+sets the run's ``service_url`` (its own ``--url``), ``service_run`` (the job's id) and
+``service_store`` (its ``--store``, the segment store the service replays from) and hands
+the child its token in FAPL_TOKEN; the child publishes the pairs to the store, registers
+them as the job's queries and polls the judgements back.
 """
 
 from __future__ import annotations
@@ -79,6 +83,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=Path("runs/jobs"),
         help="where each job's run directory job-<id> goes (runs/jobs); workers "
         "that take over each other's jobs must share it",
+    )
+    p.add_argument(
+        "--store",
+        type=Path,
+        default=Path(os.environ["FAPL_STORE_DIR"]) if os.environ.get("FAPL_STORE_DIR") else None,
+        help="the service's segment store directory (env FAPL_STORE_DIR): FAPL / APL jobs "
+        "labelled by the service's raters publish their pairs there",
     )
     p.add_argument("--kind", choices=KINDS, default=None, help="claim only jobs of this kind")
     p.add_argument("--name", default=None, help="worker name (default host:pid)")
@@ -139,6 +150,7 @@ def _handle(args: argparse.Namespace) -> int:
             api,
             name,
             args.runs_dir,
+            store=args.store,
             kind=args.kind,
             lease_s=args.lease,
             heartbeat_s=beat,
@@ -156,6 +168,7 @@ def work(
     name: str,
     runs_dir: Path,
     *,
+    store: Path | None = None,
     kind: str | None = None,
     lease_s: float = 60.0,
     heartbeat_s: float = 20.0,
@@ -192,7 +205,15 @@ def work(
                     return 0
                 stopping.wait(poll_s)
                 continue
-            run_job(api, job, runs_dir, lease_s=lease_s, heartbeat_s=heartbeat_s, stop=stopping)
+            run_job(
+                api,
+                job,
+                runs_dir,
+                store=store,
+                lease_s=lease_s,
+                heartbeat_s=heartbeat_s,
+                stop=stopping,
+            )
             if once:
                 return 0
         return 0
@@ -259,6 +280,7 @@ def run_job(
     *,
     lease_s: float,
     heartbeat_s: float,
+    store: Path | None = None,
     stop: threading.Event | None = None,
     on_line: Callable[[str], None] | None = None,
 ) -> str:
@@ -278,8 +300,20 @@ def run_job(
         api.report_status(job, "failed", message)
         _say(f"job {job.id}: failed, {message}")
         return "failed"
+    config = {**job.config, "algo": job.kind, "out": str(out)}
+    env = None
+    if job.kind != "sac" and config.get("rater") == "service":
+        if store is None:
+            message = "bad config: rater 'service' needs a worker started with --store"
+            api.report_status(job, "failed", message)
+            _say(f"job {job.id}: failed, {message}")
+            return "failed"
+        config.update(
+            service_url=api.base_url, service_run=job.id, service_store=str(store.resolve())
+        )
+        env = {**os.environ, "FAPL_TOKEN": api.token or ""}
     try:  # a bad config fails the job with the field's name, before any child starts
-        TrainConfig.from_dict({**job.config, "algo": job.kind, "out": str(out)})
+        TrainConfig.from_dict(config)
     except (TypeError, ValueError) as exc:
         api.report_status(job, "failed", f"bad config: {exc}")
         _say(f"job {job.id}: failed, bad config: {exc}")
@@ -287,7 +321,6 @@ def run_job(
     out.mkdir(parents=True, exist_ok=True)
     spec = out / "job.json"
     resume = (out / "checkpoint").exists()
-    config = {**job.config, "algo": job.kind, "out": str(out)}
     spec.write_text(json.dumps({"config": config, "resume": resume}))
     how = "resuming from its checkpoint" if resume else "starting"
     _say(f"job {job.id} ({job.kind}, attempt {job.attempt}): {how} in {out}")
@@ -302,6 +335,7 @@ def run_job(
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
+            env=env,
             # Its own session: only this worker signals it, exactly once (a Ctrl-C meant for
             # the worker must not reach the child too: a second signal skips the checkpoint).
             start_new_session=True,

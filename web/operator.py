@@ -96,6 +96,14 @@ class RunsTab(_Refreshing):
             self.humans = gui.add_number("Humans", initial_value=5, min=0, max=30, step=1)
             self.episodes = gui.add_number("Episodes", initial_value=2000, min=1, step=1)
             self.demos = gui.add_number("Demonstrations", initial_value=100, min=0, step=1)
+            # FAPL / APL: who labels (the service's raters, or the in-process synthetic one)
+            self.rater = gui.add_dropdown(
+                "Labels from", options=("service", "synthetic"), initial_value="service"
+            )
+            self.labels = gui.add_number("Labels", initial_value=500, min=1, step=1)
+            self.exploration = gui.add_number(
+                "Exploration episodes", initial_value=300, min=1, step=1
+            )
             self.seed = gui.add_number("Seed", initial_value=0, min=0, step=1)
             launch = gui.add_button("Launch", color="green")
         with gui.add_folder("Cancel a job"):
@@ -167,17 +175,18 @@ class RunsTab(_Refreshing):
 
     def _launch(self) -> None:
         kind = self.kind.value
-        config = {
-            "algo": kind,
-            "preset": self.preset.value,
-            "humans": int(self.humans.value),
-            "episodes": int(self.episodes.value),
-            "seed": int(self.seed.value),
-        }
-        if kind == "sac":  # FAPL / APL learn their reward
-            config["reward"] = self.reward.value
-        if kind != "apl":  # APL starts without demonstrations
-            config["demos"] = int(self.demos.value)
+        config = job_config(
+            kind,
+            preset=self.preset.value,
+            humans=int(self.humans.value),
+            episodes=int(self.episodes.value),
+            seed=int(self.seed.value),
+            reward=self.reward.value,
+            demos=int(self.demos.value),
+            rater=self.rater.value,
+            labels=int(self.labels.value),
+            exploration=int(self.exploration.value),
+        )
         try:
             job = self.api.create_job(self.kind.value, config)
         except (ApiError, ApiUnreachable) as exc:
@@ -195,6 +204,40 @@ class RunsTab(_Refreshing):
             return
         self.note.content = f"Job {job.id} is {job.status}."
         self._since = REFRESH_SECONDS
+
+
+def job_config(
+    kind: str,
+    *,
+    preset: str,
+    humans: int,
+    episodes: int,
+    seed: int,
+    reward: str,
+    demos: int,
+    rater: str,
+    labels: int,
+    exploration: int,
+) -> dict:
+    """The job config the launch form sends (trainer.config.TrainConfig fields)."""
+    config: dict = {
+        "algo": kind,
+        "preset": preset,
+        "humans": humans,
+        "episodes": episodes,
+        "seed": seed,
+    }
+    if kind == "sac":  # FAPL / APL learn their reward
+        config["reward"] = reward
+    if kind != "apl":  # APL starts without demonstrations
+        config["demos"] = demos
+    if kind != "sac":  # the reward learnt from preferences
+        config["rater"] = rater
+        config["labels"] = labels
+    if kind == "fapl":  # the first third of the exploration into B, as the paper's 1,000/3,000
+        config["exploration_episodes"] = exploration
+        config["temporary_episodes"] = exploration // 3
+    return config
 
 
 class AdminTab(_Refreshing):

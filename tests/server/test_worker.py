@@ -112,6 +112,9 @@ TINY_APL = {
 }
 
 
+# SQLite only: the worker is an HTTP client, and a preference job on both databases is
+# test_service_loop's (the job routes themselves: test_job_leases, on both).
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
 def test_a_worker_runs_an_apl_job_and_fails_one_naming_another_algo(service, tmp_path):
     s, c, token_file = service
     good = c.post(f"{V}/jobs", json={"kind": "apl", "config": TINY_APL}).json()
@@ -137,6 +140,22 @@ def test_the_ui_offers_the_job_kinds_workers_run():
     from web.operator import JOB_KINDS
 
     assert JOB_KINDS == KINDS
+
+
+@pytest.mark.parametrize("rater", ["service", "synthetic"])
+def test_the_launch_forms_defaults_make_a_config_a_worker_accepts(rater):
+    from trainer.config import TrainConfig
+    from web.operator import JOB_KINDS, job_config
+
+    for kind in JOB_KINDS:
+        config = job_config(
+            kind, preset="fapl", humans=5, episodes=2000, seed=0, reward="handcrafted",
+            demos=100, rater=rater, labels=500, exploration=300,
+        )  # fmt: skip
+        if config.get("rater") == "service":  # what the worker fills in
+            config.update(service_url="http://x", service_run=1, service_store="/x")
+        cfg = TrainConfig.from_dict(config)
+        assert cfg.algo == kind
 
 
 def test_cancel_stops_the_training_child(service, tmp_path):

@@ -33,6 +33,29 @@ def start_fapl_run(tmp_path, log_name: str, *extra: str, runs: str = "runs"):
     return proc, log, text
 
 
+#: A demo job small enough for a test: its first pairs come within seconds.
+TINY_DEMO_JOB = {
+    "humans": 2, "num_envs": 2, "demos": 2, "exploration_episodes": 2, "temporary_episodes": 1,
+    "episodes": 6, "learning_starts": 0, "buffer_capacity": 4000, "batch_size": 16,
+    "updates_per_step": 0.25, "eval_every": 0, "tensorboard": False, "segment_length": 10,
+    "labels": 4, "labels_per_round": 2, "round_every": 50, "poll_every": 0.2,
+    "reward_hidden": 16, "reward_epochs": 3, "heldout_segments": 0,
+    "sac": {"hidden_sizes": [16, 16]},
+}  # fmt: skip
+
+
+def wait_job(api, headers, job_id, statuses, timeout, root):
+    deadline = time.monotonic() + timeout
+    while True:
+        request = urllib.request.Request(f"{api}/api/v1/jobs/{job_id}", headers=headers)
+        job = json.loads(urllib.request.urlopen(request).read())
+        if job["status"] in statuses:
+            return job
+        log = root / "worker.log"
+        assert time.monotonic() < deadline, (job, log.read_text() if log.exists() else "")
+        time.sleep(0.5)
+
+
 def stop(proc, log) -> None:
     proc.send_signal(signal.SIGINT)  # Ctrl-C
     try:
@@ -67,43 +90,37 @@ def test_fapl_run_serves_the_ui_and_prints_a_rater_and_an_admin_link(tmp_path, p
         boss.wait_for_function("() => document.body.innerText.includes('Admin')", timeout=30_000)
         assert "Signed in as admin (admin)" in boss.inner_text("body")
 
-        # The embedded default runs the jobs operators launch: fapl run's local worker.
+        # The embedded default runs jobs in fapl run's local worker: the demo FAPL job
+        # queued on first use is claimed by it.
         token = (tmp_path / "runs" / "admin-token").read_text().strip()
-        headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
-        tiny = {"humans": 2, "episodes": 2, "num_envs": 2, "demos": 1, "learning_starts": 0,
-                "buffer_capacity": 2000, "batch_size": 16, "eval_every": 0,
-                "tensorboard": False, "sac": {"hidden_sizes": [16, 16]}}  # fmt: skip
-        body = json.dumps({"kind": "sac", "config": tiny}).encode()
-        request = urllib.request.Request(api + "/api/v1/jobs", body, headers, method="POST")
-        job = json.loads(urllib.request.urlopen(request).read())
-        deadline = time.monotonic() + 180
-        while job["status"] in ("queued", "running"):
-            assert time.monotonic() < deadline, (
-                job,
-                (tmp_path / "runs" / "worker.log").read_text(),
-            )
-            time.sleep(0.5)
-            request = urllib.request.Request(f"{api}/api/v1/jobs/{job['id']}", headers=headers)
-            job = json.loads(urllib.request.urlopen(request).read())
-        assert job["status"] == "done", (job, (tmp_path / "runs" / "worker.log").read_text())
-        assert (tmp_path / "runs" / "jobs" / f"job-{job['id']}" / "summary.json").is_file()
+        headers = {"Authorization": f"Bearer {token}"}
+        assert re.search(r"queued the demo FAPL job (\d+)", text), text
+        job = wait_job(api, headers, 1, ("running",), 120, tmp_path / "runs")
+        assert job["kind"] == "fapl" and job["config"]["rater"] == "service"
     finally:
         stop(proc, log)
     assert "trainer worker started" in log.read_text()
 
-    # With --synthetic 1 a synthetic rater labels the demo pairs through the API. (A run of
-    # its own, in a fresh directory: in the first it would label every pair before the
-    # browser's rater had one to see, and the browsers hold the first run's few pairs.)
-    proc, log, text = start_fapl_run(tmp_path, "run2.log", "--synthetic", "1", runs="runs2")
+    # With --synthetic 1 a synthetic rater labels the demo pairs and the demo FAPL job's
+    # (here a tiny one) through the API: the job asks its pairs of the service, gets them
+    # judged, refits its reward and finishes. (A run of its own, in a fresh directory: in
+    # the first the rater would label every pair before the browser's rater had one.)
+    tiny = tmp_path / "tiny.json"
+    tiny.write_text(json.dumps(TINY_DEMO_JOB))
+    proc, log, text = start_fapl_run(
+        tmp_path, "run2.log", "--synthetic", "1", "--demo-job-config", str(tiny), runs="runs2"
+    )
     try:
         api = re.search(r"listening on (\S+)", text).group(1)
         token = (tmp_path / "runs2" / "admin-token").read_text().strip()
         headers = {"Authorization": f"Bearer {token}"}
-        request = urllib.request.Request(f"{api}/api/v1/judgements", headers=headers)
-        deadline = time.monotonic() + 90
-        while not json.loads(urllib.request.urlopen(request).read())["judgements"]:
-            assert time.monotonic() < deadline, (tmp_path / "runs2" / "raters.log").read_text()
-            time.sleep(0.5)
+        job = wait_job(api, headers, 1, ("done", "failed"), 240, tmp_path / "runs2")
+        assert job["status"] == "done", (job, (tmp_path / "runs2" / "worker.log").read_text())
+        request = urllib.request.Request(f"{api}/api/v1/judgements?run_id=1", headers=headers)
+        judged = json.loads(urllib.request.urlopen(request).read())["judgements"]
+        assert judged, (tmp_path / "runs2" / "raters.log").read_text()
+        summary = json.loads((tmp_path / "runs2" / "jobs" / "job-1" / "summary.json").read_text())
+        assert summary["preference"]["pairs_labelled"] >= 1, summary
         assert "1 synthetic raters labelling" in log.read_text()
     finally:
         stop(proc, log)

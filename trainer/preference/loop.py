@@ -75,7 +75,7 @@ from trainer.preference.metrics import collision_auc, label_accuracy, spearman
 from trainer.preference.raters import RaterKnobs, SyntheticRater
 from trainer.preference.score import step_scores
 from trainer.preference.segments import cut_windows
-from trainer.preference.selection import select_pairs
+from trainer.preference.selection import pair_probabilities, select_pairs
 from trainer.preference.source import Judgement, Pair
 from trainer.preference.synthetic import SyntheticSource
 from trainer.reward_model import RewardEnsemble
@@ -96,15 +96,32 @@ class PoolSegment:
     features: np.ndarray
     scores: np.ndarray
     collided: bool
+    records: tuple[Any, ...] | None = None  # kept for the service (it replays them)
+    episode: int = 0
+    source: str = "policy"
 
 
 class SegmentRecorder:
     """Per-world step records of the episodes being collected, cut into a bounded pool of
-    recent segments when they end (module docstring)."""
+    recent segments when they end (module docstring). ``keep_records``: each segment keeps
+    its step records (to be published for people to replay); ``prefix`` starts every
+    segment id (the service's ids are unique across runs)."""
 
-    def __init__(self, num_envs: int, length: int, capacity: int, fov: float) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        length: int,
+        capacity: int,
+        fov: float,
+        *,
+        keep_records: bool = False,
+        prefix: str = "",
+    ) -> None:
         self.length = length
         self.fov = fov
+        self.keep_records = keep_records
+        self.prefix = prefix
+        self.phase = "policy"  # the pool segments' source: "exploration" while exploring
         self.steps: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
         self.pool: deque[PoolSegment] = deque(maxlen=capacity)
         self.fixed: list[PoolSegment] = []  # demonstrations' segments: always candidates
@@ -134,10 +151,20 @@ class SegmentRecorder:
         """The segments queries are chosen from: the demonstrations', then the recent ones."""
         return [*self.fixed, *self.pool]
 
-    def _segment(self, episode: int, start: int, records: Sequence[Any], features) -> PoolSegment:
+    def _segment(
+        self, episode: int, start: int, records: Sequence[Any], features, source: str
+    ) -> PoolSegment:
         scores = step_scores([rec.rater_view(self.fov) for rec in records])
         collided = any(rec.events.collision for rec in records)
-        return PoolSegment(f"ep{episode}/{start}", features.astype(np.float32), scores, collided)
+        return PoolSegment(
+            f"{self.prefix}ep{episode}.{start}",
+            features.astype(np.float32),
+            scores,
+            collided,
+            tuple(records) if self.keep_records else None,
+            episode,
+            source,
+        )
 
     def _finish(self, i: int, episode: int) -> None:
         steps = self.steps[i]
@@ -147,7 +174,7 @@ class SegmentRecorder:
             features = np.concatenate(
                 [np.stack([w[4] for w in window]), np.stack([w[5] for w in window])], axis=1
             )
-            self.pool.append(self._segment(episode, start, records, features))
+            self.pool.append(self._segment(episode, start, records, features, self.phase))
             self.cut += 1
 
     def add_episode(self, episode: int, records: Sequence[Any], features: np.ndarray) -> None:
@@ -157,7 +184,7 @@ class SegmentRecorder:
         for start in cut_windows(n, self.length):
             stop = start + self.length
             self.fixed.append(
-                self._segment(episode, start, records[start:stop], features[start:stop])
+                self._segment(episode, start, records[start:stop], features[start:stop], "expert")
             )
             self.cut += 1
 
@@ -167,6 +194,7 @@ class SegmentRecorder:
             "pool": list(self.pool),
             "fixed": list(self.fixed),
             "cut": self.cut,
+            "phase": self.phase,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -174,6 +202,38 @@ class SegmentRecorder:
         self.pool = deque(state["pool"], maxlen=self.pool.maxlen)
         self.fixed = list(state["fixed"])
         self.cut = int(state["cut"])
+        self.phase = state.get("phase", "policy")
+
+
+def _service_source(cfg: Any) -> Any:
+    """The labelling service as the judgement source of ``cfg`` (rater "service"), with
+    the operator token of the environment variable FAPL_TOKEN."""
+    import os
+
+    from server.client import ApiClient
+    from server.store import SegmentStore
+    from trainer.preference.service import ServiceSource
+
+    token = os.environ.get("FAPL_TOKEN")
+    if not token:
+        raise ValueError(
+            "TrainConfig.rater 'service' needs an operator token in the environment variable "
+            "FAPL_TOKEN (a fapl worker passes its own)"
+        )
+    return ServiceSource(
+        ApiClient(cfg.service_url, token),
+        cfg.service_run,
+        store=SegmentStore(cfg.service_store),
+        raters_per_pair=cfg.raters_per_pair,
+    )
+
+
+def _service_down(exc: BaseException) -> bool:
+    """Whether ``exc`` means the service cannot answer now (unreachable, or a 5xx such as
+    its database being down): the loop trains on and asks again later."""
+    from server.client import ApiError, ApiUnreachable
+
+    return isinstance(exc, ApiUnreachable) or (isinstance(exc, ApiError) and exc.status >= 500)
 
 
 def _seeds(seed: int) -> dict[str, int]:
@@ -221,12 +281,26 @@ class PreferenceReward:
             mistake=cfg.rater_mistake,
             tie_threshold=cfg.rater_tie,
         )
-        self.source = SyntheticSource(
-            self._scores,
-            [SyntheticRater("synthetic", knobs)],
-            np.random.default_rng(seeds["rater"]),
+        service = cfg.rater == "service"
+        self.source: Any = (
+            _service_source(cfg)
+            if service
+            else SyntheticSource(
+                self._scores,
+                [SyntheticRater("synthetic", knobs)],
+                np.random.default_rng(seeds["rater"]),
+            )
         )
-        self.recorder = SegmentRecorder(cfg.num_envs, cfg.segment_length, cfg.segment_pool, fov)
+        self.recorder = SegmentRecorder(
+            cfg.num_envs,
+            cfg.segment_length,
+            cfg.segment_pool,
+            fov,
+            keep_records=service,
+            prefix=f"run{cfg.service_run}." if service else "",
+        )
+        if self.phase == "explore":
+            self.recorder.phase = "exploration"
         self.fitted = False
         self.labels_used = 0  # queries asked (the budget ``labels`` counts these)
         self.rounds = 0
@@ -239,6 +313,15 @@ class PreferenceReward:
         self.prefs: list[float] = []
         self.relabel_seconds = 0.0
         self.last_metrics: dict[str, float] = {}  # the latest round's (summary.json)
+        # the round being answered (a source that answers at once closes it when asked)
+        self.pending: dict[str, tuple[PoolSegment, PoolSegment]] = {}
+        self.asked_at = 0.0  # time.time() the pending round was asked
+        self.published: set[str] = set()  # segment ids written to the service's store
+        self.labelled: dict[str, int] = {}  # pair key -> its index in pairs / prefs
+        self.late = 0  # judgements that came after their round closed
+        self._votes: dict[str, list[Judgement]] = {}
+        self._last_poll = -np.inf
+        self.service_error: str | None = None  # the last failure to reach the service
         self._heldout_seed = seeds["heldout"]
         self._heldout: dict[str, np.ndarray] | None = None
 
@@ -286,7 +369,7 @@ class PreferenceReward:
     # -------------------------------------------------------------------------- rounds
     def due(self, global_step: int, episodes_done: int) -> bool:
         """Whether a preference round runs at the end of this step."""
-        if self.labels_used >= self.cfg.labels:
+        if self.pending or self.labels_used >= self.cfg.labels:
             return False
         if self.phase == "explore":
             return episodes_done >= self.cfg.exploration_episodes
@@ -322,7 +405,9 @@ class PreferenceReward:
             }
         return self._heldout
 
-    def _choose(self, want: int) -> list[tuple[PoolSegment, PoolSegment]]:
+    def _choose(self, want: int) -> tuple[list[tuple[PoolSegment, PoolSegment]], list[float]]:
+        """``want`` new pairs of candidates, and each one's priority for the raters: the
+        ensemble's disagreement on it (0 before the first fit)."""
         pool = self.recorder.candidates()
         method = self.cfg.selection if self.fitted else "uniform"
         returns = None
@@ -330,6 +415,7 @@ class PreferenceReward:
             feats = np.stack([p.features for p in pool])
             returns = segment_returns(self.model, feats, reduce="none")
         chosen: list[tuple[PoolSegment, PoolSegment]] = []
+        index: list[tuple[int, int]] = []
         for _ in range(100):
             if len(chosen) == want:
                 break
@@ -347,7 +433,11 @@ class PreferenceReward:
                     continue
                 self.asked.add((ka, kb))
                 chosen.append((pool[a], pool[b]))
-        return chosen
+                index.append((a, b))
+        if returns is None or not index:
+            return chosen, [0.0] * len(chosen)
+        p = pair_probabilities(returns, np.asarray(index, dtype=np.int64))
+        return chosen, [float(v) for v in p.std(axis=0)]
 
     def _labelled_index(self, seg: PoolSegment) -> int:
         try:
@@ -357,38 +447,157 @@ class PreferenceReward:
             self.lab_feats.append(seg.features)
             return len(self.lab_ids) - 1
 
+    @property
+    def waiting(self) -> bool:
+        """Whether a round was asked and is waiting for its judgements."""
+        return bool(self.pending)
+
+    def waiting_line(self) -> str:
+        """One line on the pending round (the progress output while people label)."""
+        k = self.cfg.raters_per_pair
+        done = sum(len(self._votes.get(key, ())) >= k for key in self.pending)
+        some = sum(bool(self._votes.get(key)) for key in self.pending)
+        waited = time.time() - self.asked_at
+        return (
+            f"preference round {self.rounds + 1}: waiting for judgements, {done}/"
+            f"{len(self.pending)} pairs complete ({some} with one), {waited:.0f} s of "
+            f"{self.cfg.round_timeout:g} s; training goes on"
+        )
+
     def run_round(
         self, buffers: Sequence[ReplayBuffer], global_step: int, wall_seconds: float
     ) -> dict[str, float] | None:
-        """One preference round (module docstring); its metrics, None when the pool gave no
-        new pair (the round is retried at the next step)."""
-        t0 = time.perf_counter()
-        eb, b = buffers
-        if self.phase == "explore":
-            self.phase = "learn"
-            self.next_round = global_step
-            if len(b):
-                b.move_into(eb)  # Algorithm 2: EB <- EB U B (B then stays empty)
+        """Ask one preference round (module docstring) and, when the source answers at once
+        (the synthetic rater), close it: its metrics. None when the pool gave no new pair or
+        the round waits for its judgements (:meth:`collect` closes it later)."""
         want = min(self.cfg.labels_per_round, self.cfg.labels - self.labels_used)
-        chosen = self._choose(want) if len(self.recorder.candidates()) >= 2 else []
+        if len(self.recorder.candidates()) < 2:
+            return None
+        asked_before = set(self.asked)
+        chosen, priorities = self._choose(want)
         if not chosen:
             return None
-        self._scores.clear()
         queries = []
         for a, bb in chosen:
-            self._scores[a.segment_id] = a.scores
-            self._scores[bb.segment_id] = bb.scores
             key = f"q{self.labels_used + len(queries) + 1}"
             queries.append((key, a, bb))
-        self.source.request([Pair(k, a.segment_id, bb.segment_id) for k, a, bb in queries])
-        new = self.source.poll()
-        self.judgements.extend(new)
+        pairs = [Pair(k, a.segment_id, bb.segment_id) for k, a, bb in queries]
+        if isinstance(self.source, SyntheticSource):
+            self._scores.clear()
+            for _, a, bb in queries:
+                self._scores[a.segment_id] = a.scores
+                self._scores[bb.segment_id] = bb.scores
+            self.source.request(pairs)
+        else:
+            try:
+                self._publish([seg for _, a, bb in queries for seg in (a, bb)])
+                self.source.request(pairs, priorities)
+            except Exception as exc:  # ask again at the next poll; nothing was counted
+                if not _service_down(exc):
+                    raise
+                self.asked = asked_before
+                self._last_poll = time.monotonic()
+                self.service_error = str(exc)
+                return None
         self.labels_used += len(queries)
-        agg = aggregate(new)
-        for key, a, bb in queries:
-            if key in agg:
+        self.pending = {k: (a, bb) for k, a, bb in queries}
+        self.asked_at = time.time()
+        self._last_poll = -np.inf
+        return self.collect(buffers, global_step, wall_seconds)
+
+    def _publish(self, segments: Sequence[PoolSegment]) -> None:
+        """Write the segments the service does not have yet to its store, and register them."""
+        from server.store.segment import Segment
+
+        new: dict[str, PoolSegment] = {}
+        for seg in segments:
+            if seg.segment_id not in self.published:
+                new.setdefault(seg.segment_id, seg)
+        if not new:
+            return
+        batch = []
+        for seg in new.values():
+            if seg.records is None:
+                raise RuntimeError(f"segment {seg.segment_id} kept no step records to publish")
+            batch.append(
+                Segment.build(
+                    seg.records,
+                    run=f"run{self.cfg.service_run}",
+                    episode=seg.episode,
+                    source=seg.source,
+                    segment_id=seg.segment_id,
+                )
+            )
+        self.source.publish(batch)
+        self.published.update(new)
+
+    def collect(
+        self, buffers: Sequence[ReplayBuffer], global_step: int, wall_seconds: float
+    ) -> dict[str, float] | None:
+        """Poll the source for judgements (at most every ``poll_every`` s for the service)
+        and close the pending round when it is complete -- every pair with
+        ``raters_per_pair`` judgements -- or timed out with ``round_min_labels`` pairs
+        answered: then refit and relabel, and return the round's metrics; else None."""
+        cfg = self.cfg
+        now = time.monotonic()
+        if not isinstance(self.source, SyntheticSource) and now - self._last_poll < cfg.poll_every:
+            return None
+        self._last_poll = now
+        try:
+            new = self.source.poll()
+        except Exception as exc:  # train on; poll again later
+            if not _service_down(exc):
+                raise
+            self.service_error = str(exc)
+            return None
+        self.service_error = None
+        for j in new:
+            self.judgements.append(j)
+            self._votes.setdefault(j.pair, []).append(j)
+            if j.pair in self.pending:
+                continue
+            self.late += 1
+            if j.pair in self.labelled:  # a late judgement of a labelled pair: a new mean
+                pref = aggregate(self._votes[j.pair]).get(j.pair)
+                if pref is not None:
+                    self.prefs[self.labelled[j.pair]] = pref
+        if not self.pending:
+            return None
+        k = cfg.raters_per_pair
+        complete = all(len(self._votes.get(key, ())) >= k for key in self.pending)
+        answered = sum(bool(self._votes.get(key)) for key in self.pending)
+        timed_out = (
+            time.time() - self.asked_at >= cfg.round_timeout and answered >= cfg.round_min_labels
+        )
+        if not (complete or timed_out):
+            return None
+        return self._close(buffers, global_step, wall_seconds)
+
+    def _close(
+        self, buffers: Sequence[ReplayBuffer], global_step: int, wall_seconds: float
+    ) -> dict[str, float]:
+        t0 = time.perf_counter()
+        eb, b = buffers
+        k = self.cfg.raters_per_pair
+        short = [key for key in self.pending if len(self._votes.get(key, ())) < k]
+        if short and not isinstance(self.source, SyntheticSource):
+            try:
+                self.source.withdraw(short)
+            except Exception as exc:  # they stay open; late judgements count where labelled
+                if not _service_down(exc):
+                    raise
+        for key, (a, bb) in self.pending.items():
+            pref = aggregate(self._votes.get(key, ())).get(key)
+            if pref is not None:
+                self.labelled[key] = len(self.prefs)
                 self.pairs.append((self._labelled_index(a), self._labelled_index(bb)))
-                self.prefs.append(agg[key])
+                self.prefs.append(pref)
+        self.pending = {}
+        if self.phase == "explore":
+            self.phase = "learn"
+            self.recorder.phase = "policy"
+            if len(b):
+                b.move_into(eb)  # Algorithm 2: EB <- EB U B (B then stays empty)
         self.rounds += 1
         self.next_round = global_step + self.cfg.round_every
         metrics: dict[str, float] = {
@@ -430,6 +639,17 @@ class PreferenceReward:
         self.last_metrics = metrics
         return metrics
 
+    def finish(self) -> None:
+        """The run is over: withdraw the pending round's queries (nobody should label for a
+        run that will not read them) and forget the round."""
+        if self.pending and not isinstance(self.source, SyntheticSource):
+            try:
+                self.source.withdraw(list(self.pending))
+            except Exception as exc:
+                if not _service_down(exc):
+                    raise
+        self.pending = {}
+
     # --------------------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -451,6 +671,11 @@ class PreferenceReward:
             "prefs": list(self.prefs),
             "relabel_seconds": self.relabel_seconds,
             "last_metrics": dict(self.last_metrics),
+            "pending": dict(self.pending),
+            "asked_at": self.asked_at,
+            "published": sorted(self.published),
+            "labelled": dict(self.labelled),
+            "late": self.late,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -473,3 +698,15 @@ class PreferenceReward:
         self.prefs = list(state["prefs"])
         self.relabel_seconds = float(state["relabel_seconds"])
         self.last_metrics = dict(state["last_metrics"])
+        self.pending = dict(state.get("pending", {}))
+        self.asked_at = float(state.get("asked_at", 0.0))
+        self.published = set(state.get("published", ()))
+        self.late = int(state.get("late", 0))
+        self._votes = {}
+        for j in self.judgements:
+            self._votes.setdefault(j.pair, []).append(j)
+        if "labelled" in state:
+            self.labelled = dict(state["labelled"])
+        else:  # an older checkpoint: the pairs with a label, in the order they were labelled
+            agg = aggregate(self.judgements)
+            self.labelled = {key: i for i, key in enumerate(agg)}
