@@ -9,6 +9,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from envsim.events import (
+    F_COLLISION,
+    F_DISCOMFORT,
+    F_GOAL,
+    F_TIMEOUT,
+    FLAG_NAMES,
+    OUTCOME_COLLISION,
+    OUTCOME_NAMES,
+    OUTCOME_SUCCESS,
+    OUTCOME_TIMEOUT,
+)
 from envsim.record import HumansState, RobotState, StepEvents, StepRecord
 from envsim.scenarios import (
     CrowdNavConfig,
@@ -21,7 +32,6 @@ from envsim.scenarios import (
 )
 from envsim.state import FullState
 from envsim.world import (
-    FLAG_NAMES,
     HHEAD,
     HPX,
     HPY,
@@ -29,7 +39,6 @@ from envsim.world import (
     HVIS,
     HVX,
     HVY,
-    OUTCOME_NAMES,
     RGX,
     RGY,
     RHEAD,
@@ -307,8 +316,8 @@ class CrowdEnv(gym.Env):
             w.refill_pool(0, self._episode_rng)
         self._stepped = True
         oc = int(w.outcome[0])
-        terminated = oc == 1 or oc == 2
-        truncated = oc == 3
+        terminated = oc in (OUTCOME_SUCCESS, OUTCOME_COLLISION)
+        truncated = oc == OUTCOME_TIMEOUT
         self._done = terminated or truncated
         return self._obs(), float(w.reward[0]), terminated, truncated, make_info(w, 0, self._case)
 
@@ -381,10 +390,10 @@ def _check_action(action) -> tuple[float, float]:
 def _events(w: World, b: int = 0) -> StepEvents:
     f = w.flags[b]
     return StepEvents(
-        collision=bool(f[0]),
-        goal=bool(f[1]),
-        timeout=bool(f[2]),
-        discomfort=bool(f[3]),
+        collision=bool(f[F_COLLISION]),
+        goal=bool(f[F_GOAL]),
+        timeout=bool(f[F_TIMEOUT]),
+        discomfort=bool(f[F_DISCOMFORT]),
         min_distance=float(w.min_distance[b]),
     )
 

@@ -41,9 +41,16 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from envsim.env import action_space, build_config, check_case, observation_space, start_for
+from envsim.events import (
+    FLAG_NAMES,
+    OUTCOME_COLLISION,
+    OUTCOME_NAMES,
+    OUTCOME_SUCCESS,
+    OUTCOME_TIMEOUT,
+)
 from envsim.scenarios import CrowdNavConfig, FaplConfig
 from envsim.state import FullState
-from envsim.world import FLAG_NAMES, OUTCOME_NAMES, RSTEPS, RTIME, World, full_state
+from envsim.world import RSTEPS, RTIME, World, full_state
 
 __all__ = ["CrowdVectorEnv", "VECTOR_RESET_OPTIONS"]
 
@@ -166,8 +173,8 @@ class CrowdVectorEnv(VectorEnv):
             self._reset_world(int(i))
         oc = w.outcome
         rewards = w.reward.copy()
-        terminated = ((oc == 1) | (oc == 2)) & sel
-        truncated = (oc == 3) & sel
+        terminated = ((oc == OUTCOME_SUCCESS) | (oc == OUTCOME_COLLISION)) & sel
+        truncated = (oc == OUTCOME_TIMEOUT) & sel
         self._autoreset = terminated | truncated
         return self._obs(), rewards, terminated, truncated, self._infos()
 

@@ -26,22 +26,31 @@ import math
 import numba
 import numpy as np
 
+from envsim.events import (
+    F_COLLISION,
+    F_DANGER,
+    F_DISCOMFORT,
+    F_GOAL,
+    F_TIMEOUT,
+    FLAG_NAMES,
+    OUTCOME_COLLISION,
+    OUTCOME_NONE,
+    OUTCOME_SUCCESS,
+    OUTCOME_TIMEOUT,
+    outcome_and_reward,
+)
 from envsim.geometry import heading_of, in_fov, point_to_segment_dist
 from envsim.orca import orca_step_batch
 from envsim.scenarios import CrowdNavConfig, FaplConfig, StartState, goal_pool_size
 from envsim.state import FullState, HumansFullState, RobotFullState
 
-__all__ = ["World", "full_state", "OUTCOME_NAMES", "FLAG_NAMES"]
+__all__ = ["World", "full_state"]
 
 # Column indices (see module docstring).
 HPX, HPY, HVX, HVY, HGX, HGY, HRAD, HVPREF, HHEAD, HVIS = range(10)
 RPX, RPY, RVX, RVY, RGX, RGY, RRAD, RVMAX, RVMIN, RTIME, RSTEPS, RHEAD = range(12)
 H_COLS, R_COLS = 10, 12
 
-#: ``World.outcome`` codes -> the info's "outcome" value
-OUTCOME_NAMES = (None, "success", "collision", "timeout")
-#: columns of ``World.flags``
-FLAG_NAMES = ("collision", "goal", "timeout", "discomfort", "danger")
 
 # prm (float64) and iprm (int64) slots.
 (
@@ -171,7 +180,7 @@ def _load_world(
     reward[b] = 0.0
     for j in range(flags.shape[1]):
         flags[b, j] = False
-    outcome[b] = 0
+    outcome[b] = OUTCOME_NONE
     min_dist[b] = d
     _observe_world(b, H, R, prm, iprm, obs_r, obs_h, mask)
 
@@ -297,41 +306,27 @@ def _step(
         reaching_goal = math.sqrt(gdx * gdx + gdy * gdy) < rr
         t = R[b, RTIME]
 
-        r = 0.0
-        oc = 0
-        if crowdnav:
-            if t >= prm[P_TIME_LIMIT] - 1:
-                oc = 3
-            elif collision:
-                r = prm[P_COLLISION]
-                oc = 2
-            elif reaching_goal:
-                r = prm[P_SUCCESS]
-                oc = 1
-            elif dmin < danger_d:
-                r = (dmin - danger_d) * prm[P_FACTOR] * dt
-        else:
-            # The paper's Eq. 1, in its order: collision, danger, goal.
-            if collision:
-                r = prm[P_COLLISION]
-                oc = 2
-            else:
-                if dmin < danger_d:
-                    r = (dmin - danger_d) * prm[P_FACTOR]
-                elif reaching_goal:
-                    r = prm[P_SUCCESS]
-                if reaching_goal:
-                    oc = 1
-                elif t + dt >= prm[P_TIME_LIMIT]:
-                    oc = 3
+        r, oc = outcome_and_reward(
+            crowdnav,
+            collision,
+            reaching_goal,
+            dmin,
+            t,
+            dt,
+            prm[P_TIME_LIMIT],
+            danger_d,
+            prm[P_SUCCESS],
+            prm[P_COLLISION],
+            prm[P_FACTOR],
+        )
         reward[b] = r
         outcome[b] = oc
         min_dist[b] = dmin
-        flags[b, 0] = oc == 2
-        flags[b, 1] = oc == 1
-        flags[b, 2] = oc == 3
-        flags[b, 3] = dmin < prm[P_DISCOMFORT]
-        flags[b, 4] = dmin < danger_d
+        flags[b, F_COLLISION] = oc == OUTCOME_COLLISION
+        flags[b, F_GOAL] = oc == OUTCOME_SUCCESS
+        flags[b, F_TIMEOUT] = oc == OUTCOME_TIMEOUT
+        flags[b, F_DISCOMFORT] = dmin < prm[P_DISCOMFORT]
+        flags[b, F_DANGER] = dmin < danger_d
 
         # Move everyone.
         R[b, RPX] = rpx + ax * dt
@@ -382,8 +377,8 @@ class World:
         obs_robot (B, 10) float32, obs_humans (B, N, 4) float32, mask (B, N) int8: the
             observation of the current state.
         action (B, 2): the (clipped) action of the last step; reward (B,), flags (B, 5)
-            bool (``FLAG_NAMES``), min_distance (B,), outcome (B,) int8
-            (``OUTCOME_NAMES``): what the last step produced.
+            bool (columns ``envsim.events.F_*``), min_distance (B,), outcome (B,) int8
+            (``envsim.events.OUTCOME_*``): what the last step produced.
     """
 
     def __init__(self, cfg: FaplConfig | CrowdNavConfig, num_worlds: int):

@@ -15,6 +15,12 @@ import pyrvo
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from orca_variants import (
+    orca_step,
+    orca_step_batch_info,
+    orca_step_batch_ordered,
+    orca_step_batch_parallel,
+)
 
 from envsim import orca
 
@@ -32,7 +38,7 @@ def run_info(pos, vel, pref, radius, max_speed, active=None, **params):
     out = np.empty((b, n, 2), dtype=F32)
     n_lines = np.empty((b, n), dtype=np.int32)
     fail = np.empty((b, n), dtype=np.int32)
-    orca.orca_step_batch_info(
+    orca_step_batch_info(
         pos,
         np.ascontiguousarray(vel, dtype=F32),
         np.ascontiguousarray(pref, dtype=F32),
@@ -358,7 +364,7 @@ def test_ordered_kernel_matches_a_persistent_rvo2_simulator():
                 [sim.get_agent_velocity(i).to_tuple() for i in range(n_active)], F32
             ).reshape(-1, 2)
             out = np.empty((1, n, 2), F32)
-            orca.orca_step_batch_ordered(
+            orca_step_batch_ordered(
                 pos[None],
                 vel[None],
                 pref[None],
@@ -394,7 +400,7 @@ def test_ordered_kernel_from_index_order_is_the_plain_kernel():
     orca.orca_step_batch(*args, plain)
     tree_order = np.tile(np.arange(n, dtype=np.int64), (n_batch, 1))
     ordered = np.empty_like(plain)
-    orca.orca_step_batch_ordered(*args, tree_order, ordered)
+    orca_step_batch_ordered(*args, tree_order, ordered)
     assert np.array_equal(plain, ordered, equal_nan=True)
     # The order was updated in place to RVO2's k-d tree order: still a permutation,
     # active slots first.
@@ -404,7 +410,7 @@ def test_ordered_kernel_from_index_order_is_the_plain_kernel():
     bad = tree_order.copy()
     bad[0, 0] = bad[0, 1]
     with pytest.raises(ValueError, match="permutation"):
-        orca.orca_step_batch_ordered(*args, bad, ordered)
+        orca_step_batch_ordered(*args, bad, ordered)
 
 
 # ----------------------------------------------------------------------------------
@@ -635,13 +641,13 @@ def test_batched_equals_a_loop_of_single_scenes(n_batch, n, data):
         int(params["max_neighbors"]),
         F32(params["time_horizon"]),
     )
-    for kernel in (orca.orca_step_batch, orca.orca_step_batch_parallel):
+    for kernel in (orca.orca_step_batch, orca_step_batch_parallel):
         out = np.full((n_batch, n, 2), np.nan, F32)
         kernel(*args, out)
         assert np.array_equal(out, batched, equal_nan=True)
     for b in range(n_batch):
         out = np.full((n, 2), np.nan, F32)
-        orca.orca_step(*(a[b] for a in args[:6]), *args[6:], out)
+        orca_step(*(a[b] for a in args[:6]), *args[6:], out)
         assert np.array_equal(out, batched[b], equal_nan=True)
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from envsim.events import OUTCOME_NONE, outcome_and_reward
 from envsim.geometry import heading_of, in_fov, point_to_segment_dist
 from envsim.scenarios import CrowdNavConfig, FaplConfig
 from envsim.state import FullState
@@ -80,8 +81,8 @@ def action_space(v_pref: np.ndarray | float) -> np.ndarray:
 class LookaheadResult:
     """What each action would bring, per world b and action k.
 
-    ``actions`` (B, K, 2) m/s; ``reward`` (B, K); ``outcome`` (B, K) int8 (0 none,
-    1 success, 2 collision, 3 time-out: ``envsim.world.OUTCOME_NAMES``); ``obs_robot``
+    ``actions`` (B, K, 2) m/s; ``reward`` (B, K); ``outcome`` (B, K) int8 (the
+    ``envsim.events.OUTCOME_*`` codes; ``OUTCOME_NAMES`` names them); ``obs_robot``
     (B, K, 10) float32, ``obs_humans`` (B, K, N, 4) float32, ``mask`` (B, K, N) int8: the
     env's observation after the step.
     """
@@ -95,7 +96,7 @@ class LookaheadResult:
 
     @property
     def done(self) -> np.ndarray:
-        return self.outcome != 0
+        return self.outcome != OUTCOME_NONE
 
 
 @numba.njit(**_JIT)
@@ -163,32 +164,19 @@ def _robot_step(
             gdx = (rpx + ax * dt) - r_goal[b, 0]
             gdy = (rpy + ay * dt) - r_goal[b, 1]
             reaching_goal = math.sqrt(gdx * gdx + gdy * gdy) < rr
-            r = 0.0
-            oc = 0
-            if crowdnav:
-                if t[b] >= prm[1] - 1:
-                    oc = 3
-                elif collision:
-                    r = prm[4]
-                    oc = 2
-                elif reaching_goal:
-                    r = prm[3]
-                    oc = 1
-                elif dmin < danger_d:
-                    r = (dmin - danger_d) * prm[5] * dt
-            else:
-                if collision:
-                    r = prm[4]
-                    oc = 2
-                else:
-                    if dmin < danger_d:
-                        r = (dmin - danger_d) * prm[5]
-                    elif reaching_goal:
-                        r = prm[3]
-                    if reaching_goal:
-                        oc = 1
-                    elif t[b] + dt >= prm[1]:
-                        oc = 3
+            r, oc = outcome_and_reward(
+                crowdnav,
+                collision,
+                reaching_goal,
+                dmin,
+                t[b],
+                dt,
+                prm[1],
+                danger_d,
+                prm[3],
+                prm[4],
+                prm[5],
+            )
             reward[b, k] = r
             outcome[b, k] = oc
             nx = rpx + ax * dt
