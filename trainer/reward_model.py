@@ -13,7 +13,7 @@ s is the flat observation (:mod:`trainer.obs`), a = (vx, vy) in m/s. The ensembl
 default, as PEBBLE) gives the disagreement used for uncertainty-based query selection; the
 relabelled reward is the members' mean.
 
-Members are stored stacked ((M, in, out) weights, :class:`trainer.sac.StackedMLP`) so each
+Members are stored stacked ((M, in, out) weights, :class:`trainer.mlp.StackedMLP`) so each
 layer of all members is one batched matmul. :meth:`RewardEnsemble.predict` is the fast
 inference path used to relabel whole buffers: cache-sized chunks (4096 rows, whose
 activations stay in L2/L3; larger chunks measured slower), ``torch.inference_mode``, the
@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from trainer import capability
 from trainer.buffers import Events, RewardFn
-from trainer.sac import StackedMLP
+from trainer.mlp import StackedMLP
 
 __all__ = ["RewardEnsemble", "choose_backend"]
 
