@@ -9,9 +9,8 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["register"]
+__all__ = ["register", "preset_name", "add_preset_argument"]
 
-_SCENARIOS = ("fapl", "crowdnav")
 # the registry lives in envsim.evaluate (imported lazily); these are its built-in names,
 # for --help only: any registered policy name is accepted
 _BUILTIN_POLICIES = ("orca", "orca-full", "straight", "random")
@@ -34,20 +33,68 @@ def _pos_int(text: str) -> int:
     return v
 
 
+def preset_name(text: str) -> str:
+    """argparse ``type`` of ``--preset``: a name in :data:`envsim.scenarios.PRESETS`.
+
+    The one list of presets is imported here, when the option is parsed, so building the
+    command line stays light (envsim.scenarios loads numba).
+    """
+    from envsim.scenarios import PRESETS
+
+    if text not in PRESETS:
+        raise argparse.ArgumentTypeError(
+            f"unknown preset {text!r}; expected one of {', '.join(PRESETS)}"
+        )
+    return text
+
+
+class _DeprecatedAlias(argparse.Action):
+    """An old option name that still works, with a warning naming the new one."""
+
+    def __init__(self, option_strings, dest, new: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"fapl: warning: {option_string} is deprecated; use {self.new}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def add_preset_argument(parser: argparse.ArgumentParser, default: str = "fapl") -> None:
+    """``--preset NAME`` (:func:`preset_name`), with ``--scenario`` as a hidden deprecated
+    alias (``fapl eval`` and ``fapl demo`` called it that)."""
+    parser.add_argument(
+        "--preset",
+        type=preset_name,
+        default=default,
+        help=f"scenario preset: fapl (the paper's arena) or crowdnav (CrowdNav's circle "
+        f"crossing); default {default}",
+    )
+    parser.add_argument(
+        "--scenario",
+        dest="preset",
+        type=preset_name,
+        action=_DeprecatedAlias,
+        new="--preset",
+        default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
+    )
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``eval`` and ``demo`` to the ``fapl`` command line."""
     p = subparsers.add_parser(
         "eval",
-        help="run a robot policy over a scenario's test cases and write its metrics as JSON",
+        help="run a robot policy over a preset's test cases and write its metrics as JSON",
         description=(
-            "Run a robot policy over test cases FIRST_CASE.. of a scenario (crowdnav: "
+            "Run a robot policy over test cases FIRST_CASE.. of a preset (crowdnav: "
             "CrowdNav's test case k, seed 1000+k; fapl: default_rng([2022, k]), never a "
             "training seed) and write the metrics (success/collision/time-out rates, mean "
             "time to goal over successes, discomfort frequency, minimum separation, path "
             "length, jerk; see envsim.metrics) plus one record per episode as JSON."
         ),
     )
-    p.add_argument("--scenario", choices=_SCENARIOS, default="fapl", help="preset (default fapl)")
+    add_preset_argument(p)
     p.add_argument(
         "--policy",
         default="orca",
@@ -87,7 +134,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run one episode with a scripted robot and draw it like the paper's Fig. 3.",
     )
     d.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
-    d.add_argument("--scenario", choices=_SCENARIOS, default="fapl", help="preset (default fapl)")
+    add_preset_argument(d)
     d.add_argument("--humans", type=_nonneg_int, default=10, help="number of humans (default 10)")
     d.add_argument("--seed", type=_nonneg_int, default=0, help="episode seed (default 0)")
     d.add_argument(
@@ -133,12 +180,12 @@ def _eval(args: argparse.Namespace) -> int:
     loader = getattr(args, "load_checkpoint", None)
     if loader is not None and Path(policy).exists():
         try:
-            policy = loader(Path(policy), make_config(args.scenario, humans=args.humans), args.seed)
+            policy = loader(Path(policy), make_config(args.preset, humans=args.humans), args.seed)
         except ValueError as exc:
             return _fail(str(exc))
     try:
         report = evaluate(
-            args.scenario,
+            args.preset,
             policy,
             args.humans,
             args.episodes,
@@ -160,7 +207,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     t = m["mean_success_time"]
     line = (
-        f"{args.scenario} {args.policy} N={args.humans}, {m['episodes']} episodes "
+        f"{args.preset} {args.policy} N={args.humans}, {m['episodes']} episodes "
         f"(95% bootstrap intervals): "
         f"success {m['success_rate']:.3f}{band('success_rate')}, "
         f"collision {m['collision_rate']:.3f}{band('collision_rate')}, "
@@ -184,7 +231,7 @@ def _demo(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.fps) and args.fps > 0):
         return _fail(f"--fps must be a positive number, got {args.fps}")
     try:
-        env = CrowdEnv(preset=args.scenario, humans=args.humans, render_mode="rgb_array")
+        env = CrowdEnv(preset=args.preset, humans=args.humans, render_mode="rgb_array")
         policy = make_policy(args.policy, env.config, args.seed)
     except ValueError as exc:
         return _fail(str(exc))
@@ -208,7 +255,7 @@ def _demo(args: argparse.Namespace) -> int:
     Image.fromarray(frames[-1]).save(png)
     outcome = info["outcome"] or f"stopped after {steps} steps"
     print(
-        f"{args.scenario} demo, {args.humans} humans, seed {args.seed}, policy {args.policy}: "
+        f"{args.preset} demo, {args.humans} humans, seed {args.seed}, policy {args.policy}: "
         f"{outcome} at t = {info['time']:.2f} s"
     )
     print(f"animation: {gif}")

@@ -42,11 +42,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from envsim.metrics import EpisodeResult, bootstrap_intervals, episode_result, summarize
-from envsim.scenarios import CrowdNavConfig, FaplConfig, make_config
+from envsim.scenarios import PRESETS, CrowdNavConfig, FaplConfig, make_config
 from envsim.state import FullState
 
 __all__ = [
-    "SCENARIOS",
     "POLICIES",
     "EvalPolicy",
     "EvalReport",
@@ -54,8 +53,6 @@ __all__ = [
     "make_policy",
     "evaluate",
 ]
-
-SCENARIOS = ("fapl", "crowdnav")
 
 
 class EvalPolicy(Protocol):
@@ -189,7 +186,7 @@ def _check_int(name: str, value: Any, minimum: int) -> int:
 
 
 def evaluate(
-    scenario: str,
+    preset: str,
     policy: str | EvalPolicy,
     humans: int,
     episodes: int,
@@ -200,22 +197,22 @@ def evaluate(
     progress: bool = False,
     **overrides: Any,
 ) -> EvalReport:
-    """Run ``policy`` on test cases ``first_case ..`` of ``scenario`` and measure it.
+    """Run ``policy`` on test cases ``first_case ..`` of ``preset`` and measure it.
 
-    ``scenario``: "fapl" or "crowdnav"; ``policy``: a name in :data:`POLICIES` or an
+    ``preset``: a name in :data:`envsim.scenarios.PRESETS`; ``policy``: a name in :data:`POLICIES` or an
     :class:`EvalPolicy`; ``humans`` N >= 0; ``episodes`` K >= 1; ``seed``: the policy's own
     randomness (only "random" uses it); ``num_envs``: worlds stepped together (at most K
     are used); ``progress``: a tqdm bar on stderr; ``overrides``: scenario config fields.
     Bad values raise ValueError naming them.
     """
-    if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {scenario!r}; known: {list(SCENARIOS)}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown scenario preset {preset!r}; known: {list(PRESETS)}")
     humans = _check_int("humans", humans, 0)
     episodes = _check_int("episodes", episodes, 1)
     first_case = _check_int("first_case", first_case, 0)
     seed = _check_int("seed", seed, 0)
     num_envs = _check_int("num_envs", num_envs, 1)
-    cfg = make_config(scenario, humans=humans, **overrides)
+    cfg = make_config(preset, humans=humans, **overrides)
     if isinstance(policy, str):
         policy_name = policy
         pol = make_policy(policy, cfg, seed)
@@ -256,7 +253,7 @@ def evaluate(
 
         bar = tqdm(
             total=episodes,
-            desc=f"{scenario} {policy_name} N={humans}",
+            desc=f"{preset} {policy_name} N={humans}",
             unit="ep",
             file=sys.stderr,
             dynamic_ncols=True,
@@ -310,7 +307,7 @@ def evaluate(
         venv.close()
     ordered = [done_results[c] for c in cases]
     settings = {
-        "scenario": scenario,
+        "preset": preset,
         "policy": policy_name,
         "humans": humans,
         "episodes": episodes,

@@ -20,10 +20,11 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from envsim.scenarios import PRESETS
 from trainer.expert import ExpertConfig
 from trainer.sac import SACConfig
 
-__all__ = ["REWARDS", "ALGOS", "SELECTIONS", "RATERS", "PRESETS", "RESUMABLE_FIELDS", "TrainConfig"]
+__all__ = ["REWARDS", "ALGOS", "SELECTIONS", "RATERS", "RESUMABLE_FIELDS", "TrainConfig"]
 
 #: ``--reward`` choices: the env's Eq. 1, the k-NN state entropy alone (Algorithm 1), or
 #: the reward learnt from preferences (``algo`` "fapl" / "apl" only, and always theirs).
@@ -37,8 +38,6 @@ SELECTIONS = ("uniform", "disagreement", "entropy")
 #: the labelling service -- people, or ``fapl rate`` -- through its HTTP API
 #: (trainer.preference.service).
 RATERS = ("synthetic", "service")
-#: Scenario presets of envsim.
-PRESETS = ("fapl", "crowdnav")
 #: Fields that may differ between a checkpoint and the run resuming it: the length of the
 #: run, and what only decides when checkpoints are written and what is displayed (neither
 #: changes the trajectory or the metrics).

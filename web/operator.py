@@ -14,6 +14,7 @@ from concurrent.futures import Executor
 
 import numpy as np
 
+from envsim.scenarios import PRESETS
 from server.client import ApiClient, ApiError, ApiUnreachable
 
 __all__ = ["RunsTab", "AdminTab", "CURVES", "REFRESH_SECONDS"]
@@ -90,9 +91,7 @@ class RunsTab(_Refreshing):
             self.reward = gui.add_dropdown(
                 "Reward", options=("handcrafted", "entropy"), initial_value="handcrafted"
             )
-            self.preset = gui.add_dropdown(
-                "Scenario", options=("fapl", "crowdnav"), initial_value="fapl"
-            )
+            self.preset = gui.add_dropdown("Preset", options=tuple(PRESETS), initial_value="fapl")
             self.humans = gui.add_number("Humans", initial_value=5, min=0, max=30, step=1)
             self.episodes = gui.add_number("Episodes", initial_value=2000, min=1, step=1)
             self.demos = gui.add_number("Demonstrations", initial_value=100, min=0, step=1)

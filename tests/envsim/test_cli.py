@@ -78,7 +78,7 @@ def test_eval_cli_matches_crowdnav_reference_cases(tmp_path, crowdnav_reference)
     assert m["discomfort_frequency"] == pytest.approx(
         sum(e["discomfort_steps"] for e in eps) / sum(e["steps"] for e in eps)
     )
-    assert report["settings"]["scenario"] == "crowdnav" and report["settings"]["humans"] == 5
+    assert report["settings"]["preset"] == "crowdnav" and report["settings"]["humans"] == 5
 
 
 def test_eval_cli_rejects_bad_arguments(tmp_path):
@@ -162,3 +162,30 @@ def test_evaluate_rejects_bad_values():
         evaluate("fapl", "warp", 5, 1)
     with pytest.raises(ValueError, match="new non-empty"):
         register_policy("orca", POLICIES["orca"])
+
+
+def test_every_preset_option_takes_the_one_list_and_scenario_still_works():
+    import argparse
+
+    from envsim.scenarios import PRESETS
+    from fapl.cli import build_parser
+
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for argv in (
+        ["eval", "--json", "-"],
+        ["demo", "--out", "x"],
+        ["baseline", "sarl", "--out", "x"],
+    ):
+        for name in PRESETS:
+            assert parser.parse_args([*argv, "--preset", name]).preset == name
+        assert parser.parse_args(argv).preset == "fapl"
+    for command in ("eval", "demo", "train", "baseline"):
+        text = commands.choices[command].format_help()
+        assert "--preset" in text and "--scenario" not in text, command
+        assert all(name in text for name in PRESETS), command
+    # the old name of eval's and demo's option, hidden, warns and still selects the preset
+    p = fapl("eval", "--scenario", "crowdnav", "--humans", "0", "--episodes", "1", "--json", "-")
+    assert p.returncode == 0, p.stderr
+    assert "--scenario is deprecated; use --preset" in p.stderr
+    assert json.loads(p.stdout)["settings"]["preset"] == "crowdnav"

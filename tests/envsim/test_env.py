@@ -16,12 +16,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import envsim
+from envsim import scenarios
 from envsim.env import CrowdEnv
 from envsim.policies import OrcaRobotPolicy
 from envsim.record import StepRecord
 from envsim.scenarios import CrowdNavConfig, FaplConfig, make_config
 
-PRESETS = ("fapl", "crowdnav")
+PRESETS = tuple(scenarios.PRESETS)
 
 
 def goal_action(env: CrowdEnv) -> np.ndarray:

@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from envsim.cli import add_preset_argument
+
 __all__ = ["register", "load_checkpoint_policy"]
 
 _FIELDS = (
@@ -40,7 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("model", choices=("cadrl", "sarl", "rgl"))
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    p.add_argument("--preset", choices=("fapl", "crowdnav"), default="fapl")
+    add_preset_argument(p)
     for name, typ, text in _FIELDS:
         p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ, help=text)
     p.add_argument(
