@@ -55,7 +55,7 @@ from envsim.world import (
     full_state,
 )
 
-__all__ = ["CrowdEnv", "observation_space", "action_space", "RESET_OPTIONS"]
+__all__ = ["CrowdEnv", "observation_space", "observation", "action_space", "RESET_OPTIONS"]
 
 #: option keys ``reset`` understands
 RESET_OPTIONS = ("case",)
@@ -72,6 +72,43 @@ def observation_space(humans: int) -> spaces.Dict:
             "mask": mask,
         }
     )
+
+
+def observation(robot: RobotState, humans: HumansState) -> dict[str, np.ndarray]:
+    """The env's observation of a recorded state (a :class:`~envsim.record.StepRecord`'s
+    ``robot`` and ``humans``, or a final state's), exactly as ``CrowdEnv`` computes it.
+
+    ``robot`` (10,) float32 ``[vx, vy, v_max, v_min, px, py, radius, heading, gx, gy]``,
+    ``humans`` (N, 4) float32 ``[px, py, cos(beta), sin(beta)]`` for visible humans and zeros
+    for the others, ``mask`` (N,) int8 = the record's ``visible`` flags. The record holds the
+    env's float64 state (heading and field of view included), so rounding the same numbers
+    to float32 reproduces the env's observation bit for bit.
+    """
+    r = np.array(
+        [
+            robot.velocity[0],
+            robot.velocity[1],
+            robot.v_max,
+            robot.v_min,
+            robot.position[0],
+            robot.position[1],
+            robot.radius,
+            robot.heading,
+            robot.goal[0],
+            robot.goal[1],
+        ],
+        dtype=np.float64,
+    ).astype(np.float32)
+    n = len(humans)
+    h = np.zeros((n, 4), dtype=np.float32)
+    mask = np.zeros(n, dtype=np.int8)
+    for i in range(n):
+        if humans.visible[i]:
+            beta = humans.heading[i]
+            # math.cos/sin (libm, float64), as the env's compiled kernel calls them.
+            h[i] = (humans.position[i][0], humans.position[i][1], math.cos(beta), math.sin(beta))
+            mask[i] = 1
+    return {"robot": r, "humans": h, "mask": mask}
 
 
 def action_space(v_max: float) -> spaces.Box:

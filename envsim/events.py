@@ -3,7 +3,8 @@
 The rules themselves are the env's spec (:class:`envsim.env.CrowdEnv`, "Reward, episode
 end"); this module is where the code keeps them, once: the numba kernel of
 :mod:`envsim.world` and the trainer's one-step look-ahead both call
-:func:`outcome_and_reward`.
+:func:`outcome_and_reward`, and :func:`reward_of_events` recomputes the same reward from a
+step's stored events (what the trainer's buffers keep) with a scenario config's constants.
 
 Outcome codes (``World.outcome``, int8): :data:`OUTCOME_NONE` (the episode goes on),
 :data:`OUTCOME_SUCCESS`, :data:`OUTCOME_COLLISION`, :data:`OUTCOME_TIMEOUT`;
@@ -15,7 +16,10 @@ bool, one column each): :data:`F_COLLISION`, :data:`F_GOAL`, :data:`F_TIMEOUT`,
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
+import numpy as np
 
 __all__ = [
     "OUTCOME_NONE",
@@ -30,6 +34,7 @@ __all__ = [
     "F_DANGER",
     "FLAG_NAMES",
     "outcome_and_reward",
+    "reward_of_events",
 ]
 
 #: ``World.outcome`` codes (int8): none (the episode goes on), success, collision, time-out
@@ -84,3 +89,37 @@ def outcome_and_reward(
             elif t + dt >= time_limit:
                 oc = OUTCOME_TIMEOUT
     return r, oc
+
+
+def reward_of_events(
+    cfg: Any,
+    collision: Any,
+    goal: Any,
+    timeout: Any,
+    min_distance: Any,
+    *,
+    rules: str | None = None,
+) -> np.ndarray:
+    """The step rewards (n,) float64 of stored events, by :func:`outcome_and_reward`'s rules.
+
+    ``cfg``: the scenario config (:mod:`envsim.scenarios`) whose ``discomfort_dist``,
+    ``discomfort_penalty_factor``, ``success_reward``, ``collision_penalty`` and
+    ``time_step`` the reward uses; ``rules``: "fapl" (Eq. 1) or "crowdnav", default
+    ``cfg.preset``. ``collision``, ``goal`` and ``timeout`` are the step's outcome flags
+    (at most one set), ``min_distance`` (m) its closest surface distance. With the env's
+    float64 distances this equals the env's reward exactly.
+    """
+    rules = cfg.preset if rules is None else rules
+    d = np.asarray(min_distance).astype(np.float64)
+    danger = cfg.discomfort_dist
+    factor = cfg.discomfort_penalty_factor
+    if rules == "fapl":
+        r = np.where(goal, cfg.success_reward, 0.0)
+        r = np.where(d < danger, (d - danger) * factor, r)
+        return np.where(collision, cfg.collision_penalty, r)
+    if rules == "crowdnav":
+        r = np.where(d < danger, (d - danger) * factor * cfg.time_step, 0.0)
+        r = np.where(goal, cfg.success_reward, r)
+        r = np.where(collision, cfg.collision_penalty, r)
+        return np.where(timeout, 0.0, r)
+    raise ValueError(f"rules must be 'fapl' or 'crowdnav', got {rules!r}")

@@ -25,8 +25,9 @@ apart from truncations so that time-outs bootstrap. When a buffer is full the ol
 overwritten (ring), like Stable-Baselines3's buffers; size EB for the whole run to keep all.
 
 A reward function (:data:`RewardFn`) maps numpy chunks ``(obs (n, D), actions (n, A),
-next_obs (n, D), events: Events) -> rewards (n,)``; :func:`handcrafted_reward` is the paper's
-Eq. 1 over the stored events, so expert rows can be labelled by it too.
+next_obs (n, D), events: Events) -> rewards (n,)``; :func:`handcrafted_reward` builds the
+paper's Eq. 1 over the stored events with a scenario config's constants (its discomfort
+distance, penalties; envsim keeps the rules), so expert rows can be labelled by it too.
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+
+from envsim.events import reward_of_events
+from envsim.scenarios import CrowdNavConfig, FaplConfig
 
 __all__ = [
     "Source",
@@ -463,58 +467,66 @@ def sample_union(
 
 
 # ----------------------------------------------------------------------------- rewards
-COLLISION_REWARD = -0.25
-GOAL_REWARD = 1.0
-DISCOMFORT_DIST = 0.2  # m
+def handcrafted_reward(env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
+    """The paper's Eq. 1 over the stored events with ``env_config``'s constants, as a
+    :data:`RewardFn` giving (n,) float32 (the ``fapl`` preset's reward).
 
-
-def handcrafted_reward(
-    obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, events: Events
-) -> np.ndarray:
-    """The paper's Eq. 1 from the stored events, (n,) float32 (the ``fapl`` preset's reward).
-
-    -0.25 on collision; else -0.1 + d/2 if the closest surface distance d over the step is
-    below 0.2 m; else +1 on reaching the goal; else 0 (the order of Eq. 1). Computed in
-    float64 as the env does, ``(d - 0.2) * 0.5``.
+    ``collision_penalty`` (-0.25) on collision; else ``(d - discomfort_dist) *
+    discomfort_penalty_factor`` (``-0.1 + d/2`` with the defaults) if the closest surface
+    distance d over the step is below ``discomfort_dist`` (0.2 m); else ``success_reward``
+    (+1) on reaching the goal; else 0 (the order of Eq. 1). Computed in float64 as the env
+    does (:func:`envsim.events.reward_of_events`).
     """
-    d = events.min_distance.astype(np.float64)
-    r = np.where(events.goal, GOAL_REWARD, 0.0)
-    r = np.where(d < DISCOMFORT_DIST, (d - DISCOMFORT_DIST) * 0.5, r)
-    r = np.where(events.collision, COLLISION_REWARD, r)
-    return r.astype(np.float32)
+    return _EventReward(env_config, "fapl")
 
 
-CROWDNAV_TIME_STEP = 0.25  # s
+def crowdnav_reward(env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
+    """vita-epfl/CrowdNav's reward (the ``crowdnav`` preset's) over the stored events with
+    ``env_config``'s constants, as a :data:`RewardFn` giving (n,) float32.
 
-
-def crowdnav_reward(
-    obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, events: Events
-) -> np.ndarray:
-    """vita-epfl/CrowdNav's reward (the ``crowdnav`` preset), (n,) float32.
-
-    Time-out 0 (even with a collision on that step); else collision -0.25; else goal +1;
-    else ``(d - 0.2) * 0.5 * dt`` (dt = 0.25 s) if d < 0.2 m; else 0.
+    Time-out 0 (even with a collision on that step); else collision ``collision_penalty``;
+    else goal ``success_reward``; else ``(d - discomfort_dist) * discomfort_penalty_factor *
+    time_step`` if d < ``discomfort_dist``; else 0.
     """
-    d = events.min_distance.astype(np.float64)
-    r = np.where(d < DISCOMFORT_DIST, (d - DISCOMFORT_DIST) * 0.5 * CROWDNAV_TIME_STEP, 0.0)
-    r = np.where(events.goal, GOAL_REWARD, r)
-    r = np.where(events.collision, COLLISION_REWARD, r)
-    r = np.where(events.truncated, 0.0, r)
-    return r.astype(np.float32)
+    return _EventReward(env_config, "crowdnav")
 
 
-REWARD_FUNCTIONS: dict[str, RewardFn] = {
+class _EventReward:
+    """A preset's step reward over stored events (:func:`envsim.events.reward_of_events`)."""
+
+    def __init__(self, env_config: FaplConfig | CrowdNavConfig, rules: str) -> None:
+        self.env_config = env_config
+        self.rules = rules
+
+    def __call__(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, events: Events
+    ) -> np.ndarray:
+        r = reward_of_events(
+            self.env_config,
+            events.collision,
+            events.goal,
+            events.truncated,
+            events.min_distance,
+            rules=self.rules,
+        )
+        return r.astype(np.float32)
+
+
+REWARD_FUNCTIONS: dict[str, Callable[[FaplConfig | CrowdNavConfig], RewardFn]] = {
     "handcrafted": handcrafted_reward,
     "crowdnav": crowdnav_reward,
 }
-"""Event-based reward functions by name (the learnt reward model plugs in as a callable)."""
+"""Event-based reward functions by name, each built from a scenario config (the learnt
+reward model plugs in as a callable)."""
 
 
-def reward_function(name: str) -> RewardFn:
-    """Look up a reward function by name; an unknown name raises ValueError listing the known ones."""
+def reward_function(name: str, env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
+    """The reward function ``name`` with ``env_config``'s constants; an unknown name raises
+    ValueError listing the known ones."""
     try:
-        return REWARD_FUNCTIONS[name]
+        make = REWARD_FUNCTIONS[name]
     except (KeyError, TypeError):
         raise ValueError(
             f"reward: unknown reward {name!r}; expected one of {sorted(REWARD_FUNCTIONS)}"
         ) from None
+    return make(env_config)

@@ -7,7 +7,8 @@ are read by :mod:`server.store.demos`. Both are re-exported here, so ``trainer.d
 its public names.
 
 Transitions. :func:`to_transitions` turns demonstrations into the replay buffers' rows:
-``s_t`` is the env's observation computed from record t by :func:`observation` -- exactly
+``s_t`` is the env's observation computed from record t by :func:`envsim.env.observation`
+(re-exported here) -- exactly
 what ``CrowdEnv`` would have returned (same float64 values rounded to float32, same field
 of view flags, zeros for unseen humans; a test checks it against the env), ``a_t`` the
 record's action (m/s), ``s_{t+1}`` the observation of record t+1 (or of the final state),
@@ -18,7 +19,6 @@ expert triples without a reward (``has_reward`` False) and the reward function l
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -34,6 +34,7 @@ from envsim.demonstration import (
     records_of_step,
     write_jsonl,
 )
+from envsim.env import observation
 from envsim.record import HumansState, RobotState
 from server.store.demos import read_store
 
@@ -50,43 +51,6 @@ __all__ = [
     "read_store",
     "load_demonstrations",
 ]
-
-
-# ------------------------------------------------------------------------------- obs
-def observation(robot: RobotState, humans: HumansState) -> dict[str, np.ndarray]:
-    """The env's observation for a recorded state, exactly as ``CrowdEnv`` computes it.
-
-    ``robot`` (10,) float32 ``[vx, vy, v_max, v_min, px, py, radius, heading, gx, gy]``,
-    ``humans`` (N, 4) float32 ``[px, py, cos(beta), sin(beta)]`` for visible humans and zeros
-    for the others, ``mask`` (N,) int8 = the record's ``visible`` flags. The record holds the
-    env's float64 state (heading and field of view included), so rounding the same numbers
-    to float32 reproduces the env's observation bit for bit.
-    """
-    r = np.array(
-        [
-            robot.velocity[0],
-            robot.velocity[1],
-            robot.v_max,
-            robot.v_min,
-            robot.position[0],
-            robot.position[1],
-            robot.radius,
-            robot.heading,
-            robot.goal[0],
-            robot.goal[1],
-        ],
-        dtype=np.float64,
-    ).astype(np.float32)
-    n = len(humans)
-    h = np.zeros((n, 4), dtype=np.float32)
-    mask = np.zeros(n, dtype=np.int8)
-    for i in range(n):
-        if humans.visible[i]:
-            beta = humans.heading[i]
-            # math.cos/sin (libm, float64), as the env's compiled kernel calls them.
-            h[i] = (humans.position[i][0], humans.position[i][1], math.cos(beta), math.sin(beta))
-            mask[i] = 1
-    return {"robot": r, "humans": h, "mask": mask}
 
 
 # ----------------------------------------------------------------------- transitions

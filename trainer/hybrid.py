@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from envsim.scenarios import CrowdNavConfig, FaplConfig, make_config
 from trainer.buffers import (
     Events,
     ReplayBatch,
@@ -164,19 +165,23 @@ def _events(collision, goal, min_distance, terminated, truncated, source, episod
 
 class HandcraftedReward:
     """The env's Eq. 1 as a buffer label: every row's reward is
-    :func:`trainer.buffers.handcrafted_reward` of its stored events (demonstrations too).
+    :func:`trainer.buffers.handcrafted_reward` of its stored events (demonstrations too),
+    with the constants of the run's scenario config ``env_config``.
     """
 
     name = "handcrafted"
 
+    def __init__(self, env_config: FaplConfig | CrowdNavConfig) -> None:
+        self.fn = handcrafted_reward(env_config)
+
     def prepare(self, buffers: Sequence[ReplayBuffer]) -> None:
         """Label every stored row (demonstrations come without a reward)."""
         for b in buffers:
-            b.relabel(handcrafted_reward)
+            b.relabel(self.fn)
 
     def label(self, obs, actions, next_obs, **events: Any) -> np.ndarray:
         """Rewards (n,) float32 for new rows with the buffer's event columns as keywords."""
-        return handcrafted_reward(obs, actions, next_obs, _events(**events))
+        return self.fn(obs, actions, next_obs, _events(**events))
 
     def sample(
         self, buffers: Sequence[ReplayBuffer], batch_size: int, rng: np.random.Generator
@@ -293,7 +298,8 @@ class EntropyReward:
 def make_reward(cfg: Any, spec: ObsSpec) -> HandcraftedReward | EntropyReward:
     """The reward object of ``cfg.reward``: :class:`HandcraftedReward` or :class:`EntropyReward`."""
     if cfg.reward == "handcrafted":
-        return HandcraftedReward()
+        # the run's env: trainer.train builds CrowdVectorEnv(num_envs, preset, humans)
+        return HandcraftedReward(make_config(cfg.preset, humans=cfg.humans))
     if cfg.reward == "entropy":
         return EntropyReward(spec, cfg.entropy_k, cfg.entropy_reference)
     raise ValueError(f"TrainConfig.reward: unknown reward {cfg.reward!r}")

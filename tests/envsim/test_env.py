@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 import envsim
 from envsim import scenarios
-from envsim.env import CrowdEnv
+from envsim.env import CrowdEnv, observation
 from envsim.policies import OrcaRobotPolicy
 from envsim.record import StepRecord
 from envsim.scenarios import CrowdNavConfig, FaplConfig, make_config
@@ -522,3 +522,58 @@ def test_impossible_crowds_raise_instead_of_looping():
         CrowdEnv("crowdnav", humans=60, max_tries=500).reset(seed=0)
     with pytest.raises(ValueError, match="could not place human"):
         CrowdEnv("fapl", humans=200, arena_width=4.0, arena_height=4.0, max_tries=200).reset(seed=0)
+
+
+def _same_obs(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype, k
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.mark.parametrize("preset, humans", [("fapl", 5), ("fapl", 10), ("crowdnav", 5)])
+def test_observation_of_a_record_equals_the_envs(preset, humans):
+    env = CrowdEnv(preset=preset, humans=humans)
+    rng = np.random.default_rng(7)
+    checked = 0
+    episode = 0
+    while checked < 150:
+        obs, _ = env.reset(seed=100 + episode)
+        episode += 1
+        done = False
+        while not done:
+            # heads roughly to the goal with noise: long episodes, many FoV changes
+            s = env.unwrapped.full_state()
+            to_goal = s.robot.goal - s.robot.position
+            a = to_goal / max(np.linalg.norm(to_goal), 1e-9) + rng.normal(0, 0.7, 2)
+            nxt, _, term, trunc, _ = env.step(a)
+            rec = env.step_record
+            _same_obs(observation(rec.robot, rec.humans), obs)
+            obs, done = nxt, term or trunc
+            checked += 1
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_reward_of_events_is_the_envs_reward(preset):
+    """The stored-events reward equals the env's, also with a preset's constants changed."""
+    from envsim.events import reward_of_events
+
+    env = CrowdEnv(preset, humans=6, discomfort_dist=0.4, time_step=0.2)
+    rng = np.random.default_rng(1)
+    got, want, episode = [], [], 0
+    obs, _ = env.reset(seed=11)
+    while len(want) < 400:
+        to_goal = obs["robot"][8:10] - obs["robot"][4:6]
+        a = to_goal / max(np.linalg.norm(to_goal), 1e-6) + rng.normal(0, 0.6, 2)
+        obs, reward, term, trunc, info = env.step(a)
+        got.append(
+            reward_of_events(
+                env.config, info["collision"], info["goal"], info["timeout"], info["min_distance"]
+            )
+        )
+        want.append(reward)
+        if term or trunc:
+            episode += 1
+            obs, _ = env.reset(seed=11 + episode)
+    assert np.array_equal(np.array(got), np.array(want))
+    assert (np.array(want) < 0).any()

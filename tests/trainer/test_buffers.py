@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from envsim.scenarios import make_config
 from trainer.buffers import (
     Events,
     ReplayBatch,
@@ -119,7 +120,7 @@ def test_unlabelled_expert_rows_cannot_be_sampled_until_relabelled():
     assert eb.num_unlabelled == 10 and np.isnan(eb.rewards[:10]).all()
     with pytest.raises(ValueError, match="EB: .*no reward"):
         eb.sample(4, rng)
-    eb.relabel(handcrafted_reward)
+    eb.relabel(handcrafted_reward(make_config("fapl")))
     assert eb.num_unlabelled == 0
     batch = eb.sample(4, rng)
     assert torch.isfinite(batch.rewards).all()
@@ -258,7 +259,7 @@ def test_handcrafted_reward_is_eq_1():
         d=[0.0, 0.1, 0.1, 0.5, 0.2, np.inf, 0.05],
     )
     z = np.zeros((7, 1), np.float32)
-    r = handcrafted_reward(z, z, z, ev)
+    r = handcrafted_reward(make_config("fapl"))(z, z, z, ev)
     # collision; discomfort -0.1 + d/2; discomfort before goal (Eq. 1's order); goal; d = 0.2
     # is not < 0.2; nothing; collision beats everything.
     np.testing.assert_allclose(r, [-0.25, -0.05, -0.05, 1.0, 0.0, 0.0, -0.25], atol=1e-7)
@@ -269,15 +270,54 @@ def test_crowdnav_reward_rules():
     ev = _events(collision=[1, 0, 0, 0, 1], goal=[0, 1, 0, 0, 0], d=[-0.1, 0.1, 0.1, 0.5, -0.1])
     ev = ev._replace(truncated=np.array([0, 0, 0, 0, 1], bool))
     z = np.zeros((5, 1), np.float32)
-    r = crowdnav_reward(z, z, z, ev)
+    r = crowdnav_reward(make_config("crowdnav"))(z, z, z, ev)
     # collision; goal beats discomfort; discomfort scaled by dt; nothing; time-out beats all
     np.testing.assert_allclose(r, [-0.25, 1.0, -0.0125, 0.0, 0.0], atol=1e-7)
 
 
 def test_reward_function_lookup():
-    assert reward_function("handcrafted") is handcrafted_reward
+    cfg = make_config("fapl")
+    ev = _events(collision=[0, 0], goal=[1, 0], d=[0.5, 0.1])
+    z = np.zeros((2, 1), np.float32)
+    got = reward_function("handcrafted", cfg)(z, z, z, ev)
+    np.testing.assert_array_equal(got, handcrafted_reward(cfg)(z, z, z, ev))
     with pytest.raises(ValueError, match="reward: unknown reward 'learnt'"):
-        reward_function("learnt")
+        reward_function("learnt", cfg)
+
+
+@pytest.mark.parametrize("preset", ["fapl", "crowdnav"])
+def test_relabelled_rewards_follow_the_scenario_configs_constants(preset):
+    """A preset with another discomfort distance (and time step) relabels accordingly."""
+    make = handcrafted_reward if preset == "fapl" else crowdnav_reward
+    d = np.array([0.1, 0.3, 0.5, 0.5], np.float32)
+    ev = _events(collision=[0, 0, 0, 0], goal=[0, 0, 0, 1], d=d)
+    z = np.zeros((4, 1), np.float32)
+    default = make(make_config(preset))(z, z, z, ev)
+    wide = make(make_config(preset, discomfort_dist=0.4, time_step=0.1))(z, z, z, ev)
+    dt = 1.0 if preset == "fapl" else 0.1
+    d64 = d.astype(np.float64)
+    # 0.3 m is no discomfort at 0.2 m but is at 0.4 m; the goal row keeps its +1 (fapl:
+    # 0.5 m is beyond both distances)
+    np.testing.assert_array_equal(
+        wide, np.float32([(d64[0] - 0.4) * 0.5 * dt, (d64[1] - 0.4) * 0.5 * dt, 0.0, 1.0])
+    )
+    assert default[1] == 0.0 and wide[1] < 0
+    buf = ReplayBuffer(8, 1, 1)
+    buf.add(
+        z,
+        z[:, :1],
+        z,
+        terminated=ev.terminated,
+        truncated=ev.truncated,
+        collision=ev.collision,
+        goal=ev.goal,
+        min_distance=d,
+        source=Source.POLICY,
+        episode=0,
+        step=np.arange(4, dtype=np.int32),
+    )
+    buf.relabel(make(make_config(preset, discomfort_dist=0.4, time_step=0.1)))
+    np.testing.assert_array_equal(buf.rewards[:4], wide)
 
 
 @pytest.mark.parametrize(("preset", "name"), [("fapl", "handcrafted"), ("crowdnav", "crowdnav")])
@@ -319,7 +359,7 @@ def test_event_rewards_match_the_env(preset, name):
         if term or trunc:
             episode += 1
             obs, _ = env.reset(seed=3 + episode)
-    buf.relabel(reward_function(name), batch_size=97)
+    buf.relabel(reward_function(name, env.config), batch_size=97)
     np.testing.assert_allclose(buf.rewards[: len(buf)], np.float32(env_rewards), atol=1e-6)
     assert buf.collision.any() and buf.goal.any() and (buf.min_distance < 0.2).any()
     assert (buf.rewards[: len(buf)] != 0).any()

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from envsim.env import CrowdEnv
+from envsim.env import observation
 from envsim.record import StepEvents
 from envsim.vector import CrowdVectorEnv
 from trainer.demos import (
@@ -17,7 +17,6 @@ from trainer.demos import (
     FinalState,
     final_state_of,
     load_demonstrations,
-    observation,
     read_jsonl,
     records_of_step,
     to_transitions,
@@ -32,28 +31,6 @@ def _same_obs(a, b):
     for k in a:
         assert a[k].dtype == b[k].dtype, k
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-
-
-@pytest.mark.parametrize("preset, humans", [("fapl", 5), ("fapl", 10), ("crowdnav", 5)])
-def test_observation_of_a_record_equals_the_envs(preset, humans):
-    env = CrowdEnv(preset=preset, humans=humans)
-    rng = np.random.default_rng(7)
-    checked = 0
-    episode = 0
-    while checked < 150:
-        obs, _ = env.reset(seed=100 + episode)
-        episode += 1
-        done = False
-        while not done:
-            # heads roughly to the goal with noise: long episodes, many FoV changes
-            s = env.unwrapped.full_state()
-            to_goal = s.robot.goal - s.robot.position
-            a = to_goal / max(np.linalg.norm(to_goal), 1e-9) + rng.normal(0, 0.7, 2)
-            nxt, _, term, trunc, _ = env.step(a)
-            rec = env.step_record
-            _same_obs(observation(rec.robot, rec.humans), obs)
-            obs, done = nxt, term or trunc
-            checked += 1
 
 
 def test_final_state_and_vector_records_give_the_vector_envs_observations():

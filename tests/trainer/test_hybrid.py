@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from envsim.scenarios import make_config
 from trainer.buffers import ReplayBuffer, Source, handcrafted_reward
 from trainer.checkpoint import load_checkpoint
 from trainer.config import TrainConfig
@@ -79,7 +80,9 @@ def test_demonstrations_enter_eb_without_reward(demos):
     assert not eb.has_reward[:n].any() and np.isnan(eb.rewards[:n]).all()
     assert (eb.source[:n] == Source.EXPERT).all()
     assert sorted(set(eb.episode[:n].tolist())) == [10, 11, 12, 13]
-    HandcraftedReward().prepare([eb])  # with the handcrafted reward: Eq. 1 labels
+    HandcraftedReward(make_config("fapl", humans=3)).prepare(
+        [eb]
+    )  # with the handcrafted reward: Eq. 1 labels
     assert eb.has_reward[:n].all()
     expected = np.array([r.reward for d in demos for r in d.steps], np.float32)
     np.testing.assert_allclose(eb.rewards[:n], expected, atol=1e-6)  # the env's own Eq. 1
@@ -120,7 +123,10 @@ def test_handcrafted_run_labels_every_row_with_eq1(tmp_path):
     buf.load_state_dict(eb_state)
     rows = slice(0, len(buf))
     np.testing.assert_array_equal(
-        eb["rewards"], handcrafted_reward(None, None, None, buf.events(rows))
+        eb["rewards"],
+        handcrafted_reward(make_config(cfg.preset, humans=cfg.humans))(
+            None, None, None, buf.events(rows)
+        ),
     )
     # the labels of online episodes add up to the env's episodic return (Eq. 1 both ways)
     returns = [v for _, k, v in read_metrics(cfg.out) if k == "charts/episodic_return"]

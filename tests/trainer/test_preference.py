@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from envsim.env import observation
 from envsim.record import RaterStep
 from trainer.buffers import ReplayBuffer, Source
-from trainer.demos import observation
 from trainer.obs import ObsSpec
 from trainer.preference.aggregate import aggregate, gold_reliability
 from trainer.preference.learn import (

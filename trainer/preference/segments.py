@@ -30,7 +30,7 @@ labelled), ready for the segment store; their ids read ``<run>/<behaviour>/ep<k>
 
 Features. :class:`SegmentSet` carries beside the segments what the reward model reads: the
 flat observation of every step (:class:`trainer.obs.ObsSpec` layout; the env's observation
-at the start of the step, equal to ``trainer.demos.observation`` of its record) and the
+at the start of the step, equal to ``envsim.env.observation`` of its record) and the
 action, float32.
 
 Reproducibility: everything is drawn from the ``numpy.random.Generator`` passed in; the same
