@@ -1,17 +1,21 @@
 """The whole loop through the service (rater "service"): a FAPL job run by a real ``fapl
 worker`` publishes its pairs to the segment store and registers them as the job's queries;
-two synthetic raters (``fapl rate``, separate processes with their own tokens) judge them
-through the HTTP API; the trainer polls the judgements back, averages the two per pair,
-refits and relabels, and trains on while it waits. Checked on both databases: every
-judgement the trainer used is the service's, once, in id order; each label is what the
-raters' deterministic answer on the published (replayable) segments is; the run finishes
-``done``; nothing is left open for raters when it ends."""
+two synthetic raters (``fapl rate``, separate processes with their own tokens, a second
+per pair) judge them through the HTTP API; the trainer polls the judgements back, averages the two per pair,
+refits and relabels, and trains on while it waits. The worker is killed with -9 once its
+first round is out; a second worker takes the job over when the lease has run out and
+resumes it from the checkpoint the orphaned child wrote. Checked on both databases: every
+judgement the trainer used is the service's, once, in id order (none skipped or used twice
+across the takeover); each label is what the raters' deterministic answer on the published
+(replayable) segments is; the run finishes ``done``; nothing is left open for raters when
+it ends."""
 
 from __future__ import annotations
 
 import signal
 import subprocess
 import sys
+import time
 
 import httpx
 import numpy as np
@@ -78,19 +82,35 @@ def test_a_fapl_job_learns_from_the_services_raters(service, tmp_path):
     job = c.post(f"{V}/jobs", json={"kind": "fapl", "config": TINY_FAPL}).json()
     raters = subprocess.Popen(
         [sys.executable, "-m", "fapl", "rate", "--url", s.base_url, "--token-file",
-         str(token_file), "--synthetic", "2", "--poll", "0.2"],
+         str(token_file), "--synthetic", "2", "--poll", "0.2", "--think-ms", "1000"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
     )  # fmt: skip
     runs = tmp_path / "runs"
+    store = ("--store", str(store_dir), "--lease", "5", "--heartbeat", "1")
+    first = worker(s.base_url, token_file, runs, *store, "--name", "a")
+    second = None
     try:
-        proc = worker(s.base_url, token_file, runs, "--once", "--store", str(store_dir))
-        out, _ = proc.communicate(timeout=300)
+        deadline = time.monotonic() + 180
+        while not c.get(f"{V}/runs/{job['id']}/status").json()["queries"]["open"]:
+            assert time.monotonic() < deadline and first.poll() is None, "no round was asked"
+            time.sleep(0.2)
+        first.send_signal(signal.SIGKILL)  # mid-round: its pairs are out, being judged
+        first.wait(timeout=10)
+        second = worker(s.base_url, token_file, runs, *store, "--name", "b")
+        done = wait_for(c, job["id"], {"done", "failed"}, timeout=300)
     finally:
+        for p in (first, second):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        out = second.communicate(timeout=60)[0] if second is not None else ""
         raters.send_signal(signal.SIGINT)
         rated, _ = raters.communicate(timeout=60)
-    done = wait_for(c, job["id"], {"done", "failed"})
+    assert "resuming from its checkpoint" in out, out
+    assert done["worker"] == "b" and done["attempt"] == 2, done
+    log = (runs / f"job-{job['id']}" / "train.log").read_text()
+    assert "pairs labelled" in log.split("resumed", 1)[1], log  # the round it was killed in
     assert done["status"] == "done", (done, out, rated)
-    assert "waiting for judgements" in out or "asked 4 pairs" in out, out
+    assert "asked 4 pairs" in out or "waiting for judgements" in out or "round" in out, out
 
     run_dir = runs / f"job-{job['id']}"
     ckpt = load_checkpoint(run_dir)
