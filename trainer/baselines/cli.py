@@ -46,11 +46,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for name, typ, text in _FIELDS:
         p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ, help=text)
     p.add_argument(
-        "--no-query-env",
+        "--query-env",
         dest="query_env",
-        action="store_false",
-        help="look ahead with the robot's own constant-velocity prediction of the humans it "
-        "sees (default: query the simulator, CrowdNav's query_env)",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="--query-env: look ahead by reading every human's true next state from the "
+        "simulator, those outside the field of view too (CrowdNav's query_env; privileged "
+        "under partial observation); --no-query-env: the robot's own constant-velocity "
+        "prediction of the humans it tracks (default: --no-query-env with --preset fapl, "
+        "--query-env with --preset crowdnav)",
     )
     p.add_argument("--torch-threads", type=int, default=1, help="torch threads (1)")
     p.set_defaults(handler=_train)

@@ -76,11 +76,18 @@ class BaselineConfig:
     epsilon_decay: int = 4000
     target_update_interval: int = 50
     num_envs: int = 4
-    query_env: bool = True
-    """Look-ahead by querying the simulator (CrowdNav's query_env); False: the robot's own
-    constant-velocity prediction of the humans it observes."""
+    query_env: bool | None = None
+    """True: look ahead by querying the simulator for every human's true next state, those
+    outside the field of view included (CrowdNav's query_env; privileged under partial
+    observation). False: the robot's own constant-velocity prediction of the humans it
+    tracks (the honest look-ahead). None: False for the ``fapl`` preset (90 deg field of
+    view, the paper's setting), True for ``crowdnav`` (360 deg: what CrowdNav does)."""
 
     def __post_init__(self) -> None:
+        if self.query_env is None:
+            object.__setattr__(self, "query_env", self.preset == "crowdnav")
+        if not isinstance(self.query_env, bool):
+            raise ValueError(f"BaselineConfig.query_env must be a bool, got {self.query_env!r}")
         if self.model not in NETWORKS:
             raise ValueError(f"model must be one of {sorted(NETWORKS)}, got {self.model!r}")
         for f in fields(self):
