@@ -16,6 +16,7 @@ import fapl.run
 import server.cli
 import trainer.baselines.cli
 import trainer.cli
+import trainer.experiment.cli
 import trainer.preference.rate
 import trainer.worker
 import web.cli
@@ -28,6 +29,7 @@ COMMAND_MODULES = (
     envsim.cli,
     trainer.cli,
     trainer.baselines.cli,
+    trainer.experiment.cli,
     trainer.worker,
     trainer.preference.rate,
     server.cli,
@@ -60,6 +62,8 @@ def _load_checkpoint(path, cfg, seed):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # the command line as typed, for the records that name it (fapl experiment's report)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

@@ -1,0 +1,114 @@
+"""``fapl experiment paper``: the paper's experiment as one command (docs/experiment.md).
+
+Heavy imports happen in the handler, so ``fapl --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import signal
+import sys
+from pathlib import Path
+
+__all__ = ["register"]
+
+_BUDGETS = ("tiny", "small", "full")
+
+
+def _humans(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated crowd sizes like 5,10,15, got {text!r}"
+        ) from None
+    if any(v < 1 for v in values) or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(
+            f"expected distinct crowd sizes >= 1 like 5,10,15, got {text!r}"
+        )
+    return values
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return v
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "experiment",
+        help="the paper's experiment as one command: train, evaluate, report",
+        description="Experiments made of many runs, resumable, with a report.",
+    )
+    sub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
+    q = sub.add_parser(
+        "paper",
+        help="train CADRL, SARL, RGL, APL, FAPL; evaluate them and ORCA; write DIR/report.md",
+        description=(
+            "Train CADRL, SARL and RGL (CrowdNav's IL + RL, honest look-ahead) and APL and "
+            "FAPL (synthetic rater) per crowd size, evaluate them and ORCA on the same unseen "
+            "test cases, and write DIR/report.md (the paper's Table 1 and Fig. 5 beside its "
+            "own numbers, learning curves, CPU, seeds, wall times), DIR/results.json and PNG "
+            "plots. Each run lives in DIR/runs/<method>-<humans>/. Run the same command again "
+            "to resume: finished runs are skipped, APL/FAPL training resumes from its "
+            "checkpoint, an unfinished baseline training starts again. Ctrl-C stops cleanly."
+        ),
+    )
+    q.add_argument(
+        "--budget",
+        required=True,
+        choices=_BUDGETS,
+        help="full: the paper's counts (days); small: under 2 hours on 2 cores; tiny: seconds "
+        "per run, for tests (docs/experiment.md lists each budget's counts)",
+    )
+    q.add_argument("--out", type=Path, required=True, metavar="DIR", help="experiment directory")
+    q.add_argument("--seed", type=_seed, default=0, help="seed of every training run (0)")
+    q.add_argument(
+        "--humans",
+        type=_humans,
+        default=None,
+        metavar="N,N,...",
+        help="crowd sizes (default: the budget's; full and small 5,10,15)",
+    )
+    p.set_defaults(handler=_paper)
+
+
+def _sigterm(signum, frame):  # SIGTERM stops like Ctrl-C (train() has its own while it runs)
+    raise KeyboardInterrupt
+
+
+def _paper(args: argparse.Namespace) -> int:
+    from trainer.experiment.budgets import BUDGETS
+    from trainer.experiment.paper import ExperimentMismatch, run_experiment
+
+    budget = BUDGETS[args.budget]
+    argv = getattr(args, "argv", None)
+    command = shlex.join(["fapl", *argv]) if argv is not None else "fapl experiment paper"
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+
+    previous = signal.signal(signal.SIGTERM, _sigterm)
+    try:
+        run_experiment(
+            args.out, budget, humans=args.humans, seed=args.seed, command=command, say=say
+        )
+    except ExperimentMismatch as exc:
+        print(f"fapl experiment: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            f"fapl experiment: stopped. Finished runs are kept and an interrupted APL/FAPL "
+            f"training has its checkpoint; run the same command again to continue:\n  {command}",
+            file=sys.stderr,
+        )
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return 0
