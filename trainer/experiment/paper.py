@@ -95,7 +95,9 @@ def _hms(seconds: float) -> str:
 
 class _Wall:
     """Seconds spent per phase of a run, kept in ``wall.json`` across attempts (an
-    interrupted attempt's time counts too)."""
+    interrupted attempt's time counts too): wall-clock ``<phase>_s`` and this process's CPU
+    time ``<phase>_cpu_s`` (on a machine shared with other work the two differ; the runs
+    are single-threaded, so CPU time is about the wall time on an idle machine)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -104,12 +106,15 @@ class _Wall:
         self.data["attempts"] += 1
 
     def timed(self, phase: str, fn: Callable[[], Any]) -> Any:
-        t0 = time.monotonic()
+        t0, c0 = time.monotonic(), time.process_time()
         try:
             return fn()
         finally:
-            key = f"{phase}_s"
-            self.data[key] = self.data.get(key, 0.0) + time.monotonic() - t0
+            for key, dt in (
+                (f"{phase}_s", time.monotonic() - t0),
+                (f"{phase}_cpu_s", time.process_time() - c0),
+            ):
+                self.data[key] = self.data.get(key, 0.0) + dt
             write_json(self.path, self.data)
 
 
@@ -208,6 +213,8 @@ class Experiment:
             "learning_curve": learning_curve(run.method, d, self.budget.curve_window),
             "train_wall_s": wall.data.get("train_s", 0.0),
             "eval_wall_s": wall.data.get("eval_s", 0.0),
+            "train_cpu_s": wall.data.get("train_cpu_s", 0.0),
+            "eval_cpu_s": wall.data.get("eval_cpu_s", 0.0),
             "attempts": wall.data["attempts"],
             "started": started,
             "finished": _now(),
@@ -219,7 +226,8 @@ class Experiment:
             run,
             f"done: success {m['success_rate']:.2f} collision {m['collision_rate']:.2f} "
             f"time-out {m['timeout_rate']:.2f} discomfort {m['discomfort_frequency']:.3f}; "
-            f"train {_hms(result['train_wall_s'])} eval {_hms(result['eval_wall_s'])}",
+            f"train {_hms(result['train_wall_s'])} eval {_hms(result['eval_wall_s'])} "
+            f"(CPU {_hms(result['train_cpu_s'] + result['eval_cpu_s'])})",
         )
         return result
 

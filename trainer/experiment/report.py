@@ -276,13 +276,17 @@ def write_report(
         "",
         "## Runs",
         "",
-        "| run | seed | training (h:mm:ss) | evaluation | attempts | finished |",
-        "|---|---|---|---|---|---|",
+        "| run | seed | training (h:mm:ss) | evaluation | CPU time (both) | attempts | finished |",
+        "|---|---|---|---|---|---|---|",
         *[
             f"| {name} | {r['seed']} | {_hms(r['train_wall_s'])} | {_hms(r['eval_wall_s'])} | "
-            f"{r['attempts']} | {r['finished']} |"
+            f"{_hms(r['train_cpu_s'] + r['eval_cpu_s'])} | {r['attempts']} | {r['finished']} |"
             for name, r in runs.items()
         ],
+        "",
+        "Wall-clock time, and this process's CPU time: on a machine shared with other work "
+        "the first is longer; the runs use one thread, so the CPU time is about what an idle "
+        "machine takes.",
         "",
         "Each run's directory: `runs/<run>/` (its configuration in `run.json`, the test "
         "evaluation with every episode in `eval.json`).",
