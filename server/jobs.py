@@ -28,11 +28,11 @@ from server.auth import audit
 from server.db.models import RUN_STATUSES, Query, Run
 from server.errors import Conflict, InvalidInput, NotFound
 from server.json_fields import check_json_object
+from server.leases import LEASE_RANGE_S
 
 FINAL = ("done", "failed", "cancelled")
 #: Seconds a claim or heartbeat leases a job for, unless the worker asks otherwise.
 DEFAULT_LEASE_S = 60.0
-LEASE_RANGE_S = (5.0, 3600.0)
 # Transitions a worker may report with update_status().
 WORKER_TRANSITIONS = {"queued": ("running",), "running": ("running", "done", "failed")}
 

@@ -133,8 +133,11 @@ def _handle(args: argparse.Namespace) -> int:
     if not token:
         print("fapl worker: no token: give --token-file or set FAPL_TOKEN", file=sys.stderr)
         return 2
-    if not 5.0 <= args.lease <= 3600.0 or args.poll <= 0:
-        print("fapl worker: --lease must be 5..3600 s and --poll > 0", file=sys.stderr)
+    from server.leases import LEASE_RANGE_S
+
+    low, high = LEASE_RANGE_S
+    if not low <= args.lease <= high or args.poll <= 0:
+        print(f"fapl worker: --lease must be {low:g}..{high:g} s and --poll > 0", file=sys.stderr)
         return 2
     beat = args.heartbeat if args.heartbeat is not None else args.lease / 3
     if not 0 < beat < args.lease:
