@@ -49,6 +49,7 @@ WALL_CLOCK_KEYS = frozenset(
         "charts/pref_fit_s",
         "charts/pref_relabel_s",
         "charts/pref_relabel_share",
+        "charts/pref_wait_s",
     }
 )
 

@@ -40,6 +40,8 @@
 
 Diagnostics of every round (metrics.csv / TensorBoard, and one progress line):
 ``charts/pref_labels`` (queries asked so far), ``charts/pref_rounds``,
+``charts/pref_judgements`` (judgements received so far), ``charts/pref_wait_s`` (rater
+"service": seconds from asking the round to closing it),
 ``charts/pref_val_accuracy`` (the fit's held-out judgements),
 ``charts/pref_spearman``, ``charts/pref_collision_auc`` and ``charts/pref_accuracy`` (the
 learnt return against the ground-truth score on a fixed set of held-out segments: 8
@@ -603,7 +605,10 @@ class PreferenceReward:
         metrics: dict[str, float] = {
             "charts/pref_labels": self.labels_used,
             "charts/pref_rounds": self.rounds,
+            "charts/pref_judgements": len(self.judgements),
         }
+        if not isinstance(self.source, SyntheticSource):  # how long the raters took
+            metrics["charts/pref_wait_s"] = time.time() - self.asked_at
         if not self.prefs:  # every pair skipped: nothing to fit yet
             self.last_metrics = metrics
             return metrics
