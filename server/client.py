@@ -15,9 +15,12 @@ bearer token, so a client holds no privilege the API does not give that token.
 
 Answers are frozen dataclasses; errors are :class:`ApiError` subclasses carrying the HTTP
 status, the API's error ``code`` and its message (``detail``). A connection that fails
-before an answer is :class:`ApiUnreachable`. :meth:`ApiClient.submit` retries on
-connection failures and 5xx answers: the API stores an identical repeat once (200 instead
-of 201), so a retried judgement is never counted twice.
+before an answer is :class:`ApiUnreachable`; a 503 (the service's database is stopped or
+restarting, or its store is not ready) is :class:`ServiceUnavailable`. Both are
+:data:`TRANSIENT`: wait and send the same request again (raters hold their judgement, the
+worker keeps training). :meth:`ApiClient.submit` retries on connection failures and 5xx
+answers: the API stores an identical repeat once (200 instead of 201), so a retried
+judgement is never counted twice.
 
 Thread-safe: one :class:`httpx.Client` (a connection pool) per ApiClient.
 """
@@ -47,6 +50,8 @@ __all__ = [
     "NotFound",
     "Conflict",
     "InvalidRequest",
+    "ServiceUnavailable",
+    "TRANSIENT",
     "Me",
     "SegmentRef",
     "Pair",
@@ -117,11 +122,27 @@ class InvalidRequest(ApiError):
     """422 (or another 4xx): the request's values are not acceptable."""
 
 
+class ServiceUnavailable(ApiError):
+    """503: the service cannot serve this now (its database is down or restarting:
+    ``code`` ``database_unavailable``; or its store is not ready). Send the same request
+    again later (the answer's ``Retry-After`` says when): if the database went away during
+    its commit, it may have been stored, and a repeated judgement is stored once."""
+
+
 class ApiUnreachable(Exception):
     """No answer: the connection failed or timed out (nothing is known to be stored)."""
 
 
-_BY_STATUS = {401: Unauthorized, 403: Forbidden, 404: NotFound, 409: Conflict}
+#: Errors after which the same request should simply be sent again later.
+TRANSIENT = (ApiUnreachable, ServiceUnavailable)
+
+_BY_STATUS = {
+    401: Unauthorized,
+    403: Forbidden,
+    404: NotFound,
+    409: Conflict,
+    503: ServiceUnavailable,
+}
 
 
 # -- answers --------------------------------------------------------------------------------
@@ -362,8 +383,13 @@ class ApiClient:
     # -- anyone ---------------------------------------------------------------------------
 
     def health(self) -> dict[str, Any]:
-        """``GET /healthz`` (no token needed)."""
+        """``GET /healthz`` (no token needed): the process answers."""
         return self._json("GET", "/healthz", prefix="")
+
+    def ready(self) -> dict[str, Any]:
+        """``GET /readyz`` (no token needed): the process reaches its database
+        (:class:`ServiceUnavailable` while it does not)."""
+        return self._json("GET", "/readyz", prefix="")
 
     def me(self) -> Me:
         return Me(**self._json("GET", "/me"))

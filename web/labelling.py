@@ -283,8 +283,13 @@ class LabelSession:
                 self._say(f"The service refused the answer ({exc.detail}); nothing was stored.")
                 self.load_next()
                 return
+            why = (
+                "Could not reach the service"
+                if isinstance(exc, ApiUnreachable)
+                else f"The service cannot store it right now ({exc.detail})"
+            )
             self._say(
-                f"Could not reach the service; your answer to pair {pair.query_id} is kept and "
+                f"{why}; your answer to pair {pair.query_id} is kept and "
                 f"sent again in {RETRY_SECONDS:g} s."
             )
             self._executor.submit(self._retry_later, pair, choice, ms)

@@ -14,10 +14,12 @@ from datetime import datetime
 from typing import Any
 
 from fastapi import FastAPI
+from sqlalchemy import text
+from starlette.concurrency import run_in_threadpool
 
 from server.api import admin, admin_data, demonstrations, home, metrics, operator, rater, runs
 from server.api.deps import API_PREFIX, AppContext, StrictRoute
-from server.api.errors import install_error_handlers
+from server.api.errors import ERROR_RESPONSES, install_error_handlers
 from server.api.middleware import BodySizeLimit
 from server.db.engine import Database
 from server.db.migrate import check_schema
@@ -122,7 +124,25 @@ def create_app(
             return {"status": "ok"}
         return {"status": "ok", "ui": await _probe_ui(settings.ui_url)}
 
+    @app.get(
+        "/readyz",
+        tags=["health"],
+        include_in_schema=True,
+        responses={503: ERROR_RESPONSES[503]},
+    )
+    async def readyz() -> dict[str, Any]:
+        """Readiness for load balancers (no token): 200 once this process can reach its
+        database, 503 ``database_unavailable`` while it cannot (the process itself stays
+        up, and ready again by itself when the database is back)."""
+        await run_in_threadpool(_ping, db)
+        return {"status": "ok", "database": "ok"}
+
     return app
+
+
+def _ping(db: Database) -> None:
+    with db.read() as session:
+        session.execute(text("SELECT 1"))
 
 
 def start_up_sweeps(ctx: AppContext) -> None:

@@ -13,7 +13,8 @@ creates N rater accounts named ``synthetic-<seed>-<i>`` (a suffix when the name 
 Rater ``i`` draws from ``numpy.random.default_rng([seed, i])``: the same seed and the same
 pairs give the same labels. It runs until ``--labels`` judgements per rater are stored, or
 nothing was offered for ``--idle-exit`` seconds (default: keep waiting for new pairs), or
-Ctrl-C.
+Ctrl-C. While the service is unreachable or answers 503 (its database is down), each rater
+waits and retries, keeping the pair and the judgement it holds.
 """
 
 from __future__ import annotations
@@ -107,10 +108,16 @@ def _say(message: str) -> None:
 
 def rate_loop(cfg: RaterProcessConfig, api: Any | None = None) -> int:
     """One synthetic rater's loop (module docstring); returns the judgements it stored
-    (also when stopped with Ctrl-C / SIGINT, after the pair in hand)."""
+    (also when stopped with Ctrl-C / SIGINT, after the pair in hand).
+
+    While the service does not answer or answers 503 (its database is stopped or
+    restarting), the rater waits ``cfg.poll`` seconds and asks again, holding the pair it
+    leased and the judgement it made: once the service is back, the same judgement is
+    submitted (an identical repeat is stored once), never a new draw.
+    """
     import numpy as np
 
-    from server.client import ApiClient, ApiUnreachable, Conflict
+    from server.client import TRANSIENT, ApiClient, Conflict
     from trainer.preference.raters import RaterKnobs, SyntheticRater
     from trainer.preference.score import step_scores
 
@@ -120,32 +127,46 @@ def rate_loop(cfg: RaterProcessConfig, api: Any | None = None) -> int:
     api = api if api is not None else ApiClient(cfg.url, cfg.token)
     stored, skipped = 0, set()
     idle_since = time.monotonic()
-    try:
-        while cfg.labels is None or stored < cfg.labels:
+    waiting = False
+
+    def patiently(call: Any, *args: Any) -> Any:
+        """``call(*args)``, sent again every ``cfg.poll`` s while the service cannot answer."""
+        nonlocal waiting
+        while True:
             try:
-                pair = api.next_pair()
-            except ApiUnreachable as exc:
-                _say(f"{cfg.name}: the service does not answer ({exc}); retrying")
+                answer = call(*args)
+            except TRANSIENT as exc:
+                if not waiting:
+                    _say(f"{cfg.name}: the service cannot answer ({exc}); retrying")
+                    waiting = True
                 time.sleep(cfg.poll)
                 continue
+            if waiting:
+                _say(f"{cfg.name}: the service answers again")
+                waiting = False
+            return answer
+
+    try:
+        while cfg.labels is None or stored < cfg.labels:
+            pair = patiently(api.next_pair)
             if pair is None or pair.query_id in skipped:
                 if cfg.idle_exit is not None and time.monotonic() - idle_since > cfg.idle_exit:
                     break
                 time.sleep(cfg.poll)
                 continue
             started = time.monotonic()
-            scores_a = step_scores(api.segment_steps(pair.segment_a.id))
-            scores_b = step_scores(api.segment_steps(pair.segment_b.id))
+            scores_a = step_scores(patiently(api.segment_steps, pair.segment_a.id))
+            scores_b = step_scores(patiently(api.segment_steps, pair.segment_b.id))
             preference = rater.label(scores_a, scores_b, rng)
             if cfg.think_ms:
                 time.sleep(cfg.think_ms / 1000)
             if preference is None:  # B-Pref's skip: both segments uninformative
                 skipped.add(pair.query_id)
-                api.release(pair.query_id)
+                patiently(api.release, pair.query_id)
                 continue
             ms = int((time.monotonic() - started) * 1000)
             try:
-                api.submit(pair.query_id, preference, pair.display_order, ms)
+                patiently(api.submit, pair.query_id, preference, pair.display_order, ms)
             except Conflict as exc:  # the lease ran out meanwhile: the pair went elsewhere
                 _say(f"{cfg.name}: pair {pair.query_id} not stored ({exc.detail})")
                 continue
