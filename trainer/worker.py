@@ -21,7 +21,9 @@ output goes to ``job-<id>/train.log`` (appended across attempts), which the work
 into its own log and reads its progress from. The child sends itself one SIGTERM when its
 parent is gone, so a worker killed with ``kill -9`` leaves no orphan training, and the
 checkpoint the child writes then is where the next worker resumes once the lease has run
-out.
+out. A child trains only while it holds the lock of its job directory (``train.lock``):
+the next attempt's child waits until the previous one has stopped, so one job never has
+two training processes at once, even when a lease runs out before the old child is done.
 
 Job kinds: ``sac``, ``fapl`` and ``apl`` (the job's ``config`` is
 :class:`trainer.config.TrainConfig` fields; ``out`` is set by the worker, ``algo`` is the
@@ -55,6 +57,8 @@ __all__ = ["KINDS", "register", "run_job", "work"]
 
 #: Job kinds a worker can run.
 KINDS = ("sac", "fapl", "apl")
+#: Seconds between attempts while the service cannot answer.
+_RETRY_S = 2.0
 _PROGRESS = re.compile(r"episodes?\s+(\d+)\s*/\s*(\d+)")
 
 
@@ -179,7 +183,7 @@ def work(
     once: bool = False,
 ) -> int:
     """Claim and run jobs until interrupted (or, with ``once``, one job / none waiting)."""
-    from server.client import ApiUnreachable
+    from server.client import TRANSIENT
 
     stopping = threading.Event()
 
@@ -187,15 +191,20 @@ def work(
         stopping.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    # What a job needs (TrainConfig imports torch: seconds on a busy machine) is loaded
+    # before the first claim: a lease must not run out while the worker imports, or another
+    # worker takes the job over from one that is only starting it.
+    import trainer.config  # noqa: F401
+
     try:
         _say(f"{name} polling {api.base_url} for jobs every {poll_s:g} s")
         unreachable = False
         while not stopping.is_set():
             try:
                 job = api.claim_job(name, kind=kind, lease_s=lease_s)
-            except ApiUnreachable as exc:  # not up yet, or down for a while: wait, try again
+            except TRANSIENT as exc:  # not up yet, or it or its database is down: wait, again
                 if not unreachable:
-                    _say(f"the service does not answer ({exc}); retrying every {poll_s:g} s")
+                    _say(f"the service cannot answer ({exc}); retrying every {poll_s:g} s")
                 unreachable = True
                 stopping.wait(poll_s)
                 continue
@@ -290,17 +299,35 @@ def run_job(
     """Train ``job`` in a child process under its lease; returns how it ended: "done",
     "failed", "cancelled", "lost" (another attempt holds it) or "stopped" (this worker was
     asked to stop: the child checkpointed, the lease runs out and another worker resumes)."""
-    from server.client import ApiUnreachable, Conflict
+    from server.client import TRANSIENT, Conflict
+
+    def patiently(call: Callable[..., Any], *args: Any, **kw: Any) -> Any:
+        """``call`` sent again every few seconds while the service cannot answer (down,
+        or its database is: 503); None if this worker is asked to stop meanwhile."""
+        warned = False
+        while True:
+            try:
+                return call(*args, **kw)
+            except TRANSIENT as exc:
+                if not warned:
+                    _say(f"job {job.id}: the service cannot answer ({exc}); retrying")
+                    warned = True
+            if stop is not None and stop.wait(_RETRY_S):
+                return None
+            if stop is None:
+                time.sleep(_RETRY_S)
 
     if job.kind not in KINDS:
-        api.report_status(job, "failed", f"this worker cannot run jobs of kind {job.kind!r}")
+        patiently(
+            api.report_status, job, "failed", f"this worker cannot run jobs of kind {job.kind!r}"
+        )
         return "failed"
     out = (runs_dir / f"job-{job.id}").resolve()
     from trainer.config import TrainConfig
 
     if job.config.get("algo", job.kind) != job.kind:
         message = f"bad config: algo {job.config['algo']!r} in a job of kind {job.kind!r}"
-        api.report_status(job, "failed", message)
+        patiently(api.report_status, job, "failed", message)
         _say(f"job {job.id}: failed, {message}")
         return "failed"
     config = {**job.config, "algo": job.kind, "out": str(out)}
@@ -308,7 +335,7 @@ def run_job(
     if job.kind != "sac" and config.get("rater") == "service":
         if store is None:
             message = "bad config: rater 'service' needs a worker started with --store"
-            api.report_status(job, "failed", message)
+            patiently(api.report_status, job, "failed", message)
             _say(f"job {job.id}: failed, {message}")
             return "failed"
         config.update(
@@ -318,13 +345,13 @@ def run_job(
     try:  # a bad config fails the job with the field's name, before any child starts
         TrainConfig.from_dict(config)
     except (TypeError, ValueError) as exc:
-        api.report_status(job, "failed", f"bad config: {exc}")
+        patiently(api.report_status, job, "failed", f"bad config: {exc}")
         _say(f"job {job.id}: failed, bad config: {exc}")
         return "failed"
     out.mkdir(parents=True, exist_ok=True)
     spec = out / "job.json"
     resume = (out / "checkpoint").exists()
-    spec.write_text(json.dumps({"config": config, "resume": resume}))
+    spec.write_text(json.dumps({"config": config}))  # the child decides on resuming
     how = "resuming from its checkpoint" if resume else "starting"
     _say(f"job {job.id} ({job.kind}, attempt {job.attempt}): {how} in {out}")
     # The child writes to a log file in its run directory, not to a pipe: a pipe whose
@@ -364,17 +391,17 @@ def run_job(
                 if on_line is not None:
                     on_line(line)
 
-    curves = _CurveTail(api, job.id, out / "metrics.csv")
+    curves = patiently(_CurveTail, api, job.id, out / "metrics.csv")
     reader = threading.Thread(target=pump, daemon=True)
     reader.start()
     ended = None
-    next_beat = time.monotonic() + heartbeat_s
+    next_beat = time.monotonic()  # the first beat at once: the lease runs from the claim
     while child.poll() is None:
         if stop is not None and stop.is_set() and ended is None:
             ended = "stopped"
             child.send_signal(signal.SIGTERM)
         if time.monotonic() >= next_beat and ended is None:
-            next_beat = time.monotonic() + heartbeat_s
+            next_beat = time.monotonic()  # the first beat at once: the lease runs from the claim
             progress = message = None
             for line in reversed(tail):
                 m = _PROGRESS.search(line)
@@ -384,8 +411,9 @@ def run_job(
                     break
             try:
                 answer = api.heartbeat(job, progress=progress, message=message, lease_s=lease_s)
-                curves.report()
-            except ApiUnreachable as exc:  # the service is down: train on, beat again later
+                if curves is not None:
+                    curves.report()
+            except TRANSIENT as exc:  # the service or its database is down: train on, beat later
                 _say(f"job {job.id}: heartbeat failed ({exc}); retrying")
             except Conflict as exc:
                 ended = "lost"
@@ -402,34 +430,85 @@ def run_job(
     if ended is not None:
         _say(f"job {job.id}: {ended} (child exit {code})")
         return ended
-    if code == 0:
-        curves.report()  # the final evaluation's points
+    if code == 0 and curves is not None:
+        patiently(curves.report)  # the final evaluation's points
     last = "\n".join(tail)[-2000:]
     status = "done" if code == 0 else "failed"
     message = (tail[-1] if tail else "") if code == 0 else f"exit {code}: {last}"
     try:
-        api.report_status(job, status, message[-10_000:])
+        # Held until the service takes it: a job that trained to the end is reported done
+        # however long the database was away (if another worker took the job over
+        # meanwhile, this attempt is stale: 409).
+        answered = patiently(api.report_status, job, status, message[-10_000:])
     except Conflict as exc:
         _say(f"job {job.id}: finished but the lease was lost ({exc.detail})")
         return "lost"
+    if answered is None:
+        _say(f"job {job.id}: {status} but not reported (stopping); another worker resumes it")
+        return "stopped"
     _say(f"job {job.id}: {status}")
     return status
 
 
+class _Stopped(Exception):
+    """A SIGTERM before training started: nothing to checkpoint, stop now."""
+
+
+def _stop_early(signum: int, frame: object) -> None:
+    raise _Stopped(signal.Signals(signum).name)
+
+
 def _child(spec_path: Path) -> int:
-    """The training process of one job (see the module docstring)."""
+    """The training process of one job (see the module docstring).
+
+    One training process at a time per job directory: it trains only while it holds an
+    exclusive lock on ``train.lock`` there. A job taken over from a worker that died (or
+    lost its lease) may still have that worker's child writing its checkpoint; the new one
+    waits for it to stop, and only then decides whether to resume (the checkpoint it finds
+    then). The kernel releases the lock when a holder exits, however it exits; on a shared
+    filesystem the lock must be one every machine sees (NFSv4 locks, docs/deploy.md).
+    """
+    import fcntl
+
     from fapl.process import exit_with_parent
+
+    # Until train() installs its own handlers (a checkpoint at the end of the step), a
+    # SIGTERM (a cancel, or a dead worker) stops this process cleanly, releasing the lock.
+    signal.signal(signal.SIGTERM, _stop_early)
+    exit_with_parent()  # a worker killed with -9: this child checkpoints and stops
+    spec = json.loads(spec_path.read_text())
+    out = Path(spec["config"]["out"])
+    pid = os.getpid()
+    try:
+        with open(out / "train.lock", "a") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                print(f"training process {pid} waits for the previous one to stop", flush=True)
+                fcntl.flock(lock, fcntl.LOCK_EX)
+            print(f"training process {pid} holds {out}", flush=True)
+            try:
+                summary = _train_job(spec, out)
+            finally:
+                print(f"training process {pid} releases {out}", flush=True)
+    except _Stopped as exc:
+        print(f"training process {pid}: {exc} before training started; stopped", flush=True)
+        return 143
+    print(summary, flush=True)  # the last line: the job's message once it is done
+    return 0
+
+
+def _train_job(spec: dict[str, Any], out: Path) -> str:
+    """Train (or resume) the job; returns its one-line summary."""
     from trainer.config import TrainConfig
     from trainer.train import train
 
-    exit_with_parent()  # a worker killed with -9: this child checkpoints and stops
-    spec = json.loads(spec_path.read_text())
     cfg = TrainConfig.from_dict(spec["config"])
-    result = train(cfg, resume=bool(spec["resume"]))
+    # Decided under the lock: the checkpoint the previous attempt left when it stopped.
+    result = train(cfg, resume=(out / "checkpoint").exists())
     ev = result.final_eval or {}
     summary = ", ".join(f"{k} {ev[k]:.3f}" for k in ("success_rate", "collision_rate") if k in ev)
-    print(f"trained {result.episodes} episodes -> {result.out}; eval {summary or 'none'}")
-    return 0
+    return f"trained {result.episodes} episodes -> {result.out}; eval {summary or 'none'}"
 
 
 if __name__ == "__main__":
