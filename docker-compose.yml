@@ -11,7 +11,8 @@
 # Secrets: set FAPL_DB_PASSWORD and FAPL_WORKER_TOKEN in the environment or an .env file
 # beside this file. More workers: `docker compose --profile trainer up -d --scale trainer=3`
 # (they share the runs volume, so one can resume a job another's death left behind).
-# docs/server.md describes every setting (FAPL_* variables) and the API.
+# docs/deploy.md describes every variable, health checks, backups and scaling out;
+# docs/server.md the settings and the API.
 
 name: fapl
 
@@ -61,6 +62,8 @@ services:
       <<: *fapl-env
       FAPL_LEASE_SECONDS: "600"
       FAPL_GOLD_RATE: "0.1"
+      # Keeps rater pseudonyms stable across exports (>= 16 characters; empty: a new one each)
+      FAPL_PSEUDONYM_SALT: ${FAPL_PSEUDONYM_SALT:-}
     volumes:
       - store:/data/store
     ports:
@@ -69,7 +72,8 @@ services:
       db:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3)"]
+      # Ready = the service reaches its database (/healthz: the process merely answers).
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
       interval: 10s
       timeout: 5s
       retries: 6

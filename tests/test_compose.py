@@ -1,5 +1,6 @@
 """docker-compose.yml: the services exist, their commands are real `fapl` commands with real
-flags, and the settings they pass are ones the service accepts."""
+flags, and the settings they pass are ones the service accepts; every variable it sets is
+one the code reads, and docs/deploy.md documents exactly the variables the code reads."""
 
 from __future__ import annotations
 
@@ -15,7 +16,33 @@ from fapl.cli import build_parser
 from server.db.engine import normalise_url
 from server.settings import Settings
 
-COMPOSE = Path(__file__).resolve().parents[1] / "docker-compose.yml"
+REPO = Path(__file__).resolve().parents[1]
+COMPOSE = REPO / "docker-compose.yml"
+DEPLOY_DOC = REPO / "docs" / "deploy.md"
+
+
+def _read_variables() -> dict[str, str]:
+    """Every FAPL_* variable a deployed fapl program reads -> the module that reads it: the
+    service's settings (declared once, in server.settings), and the few read elsewhere
+    (each checked to be named in its module's source, so a rename fails here)."""
+    import dataclasses
+    import inspect
+
+    import server.export.pseudonyms
+    import trainer.preference.rate
+    import trainer.worker
+
+    out = {f.metadata["env"]: "server.settings" for f in dataclasses.fields(Settings)}
+    for module, names in (
+        (server.export.pseudonyms, ("FAPL_PSEUDONYM_SALT",)),
+        (trainer.worker, ("FAPL_URL", "FAPL_TOKEN")),
+        (trainer.preference.rate, ("FAPL_URL",)),
+    ):
+        source = inspect.getsource(module)
+        for name in names:
+            assert f'"{name}"' in source, f"{module.__name__} no longer reads {name}"
+            out.setdefault(name, module.__name__)
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +86,8 @@ def test_server_command_is_fapl_serve_with_valid_settings(compose):
     published = server["ports"][0].rsplit(":", 1)[1]
     assert int(published) == settings.api_port
     assert str(settings.store_dir) == "/data/store"
-    # the healthcheck polls the unauthenticated liveness route on the same port
-    assert f":{settings.api_port}/healthz" in " ".join(server["healthcheck"]["test"])
+    # the healthcheck polls the unauthenticated readiness route on the same port
+    assert f":{settings.api_port}/readyz" in " ".join(server["healthcheck"]["test"])
 
 
 def test_ui_is_fapl_web_against_the_server(compose):
@@ -86,7 +113,28 @@ def test_trainer_is_a_worker_behind_a_profile_with_a_shared_runs_volume(compose)
     assert "FAPL_TOKEN" in Path(args.handler.__code__.co_filename).read_text()
 
 
-def test_healthz_route_exists(tmp_path):
+def test_every_variable_compose_sets_is_one_the_code_reads(compose):
+    read = _read_variables()
+    for name, service in compose["services"].items():
+        for var in service.get("environment", {}):
+            if var.startswith("FAPL_"):
+                assert var in read, f"service {name!r} sets {var}, which no fapl program reads"
+
+
+def test_deploy_doc_lists_exactly_the_variables_the_code_reads():
+    text = DEPLOY_DOC.read_text()
+    read_section = text.split("## Environment variables", 1)[1].split("Variables of", 1)[0]
+    documented = set(re.findall(r"^\| `(FAPL_\w+)` \|", read_section, flags=re.M))
+    assert documented == set(_read_variables()), documented ^ set(_read_variables())
+    # ...and every variable Compose substitutes in docker-compose.yml.
+    compose_section = text.split("Variables of `docker-compose.yml`", 1)[1].split("\n## ", 1)[0]
+    substituted = set(re.findall(r"\$\{(\w+)", COMPOSE.read_text()))
+    assert substituted == set(re.findall(r"^\| `(\w+)` \|", compose_section, flags=re.M))
+
+
+def test_the_server_healthcheck_is_readiness_and_both_routes_answer(compose, tmp_path):
+    server = compose["services"]["server"]
+    assert "/readyz" in " ".join(server["healthcheck"]["test"])
     from fastapi.testclient import TestClient
 
     from server.api import create_app
@@ -97,6 +145,7 @@ def test_healthz_route_exists(tmp_path):
     try:
         with TestClient(create_app(Settings.from_env({}), db=db)) as client:
             assert client.get("/healthz").json() == {"status": "ok"}
+            assert client.get("/readyz").json() == {"status": "ok", "database": "ok"}
     finally:
         db.dispose()
 

@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,6 +24,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
+from private_postgres import PrivatePostgres, private_postgres_or_skip
 from sqlalchemy import create_engine, inspect, select, text
 from sqlalchemy.pool import NullPool
 
@@ -308,6 +310,35 @@ def seed_over_http(
         return tokens
 
 
+def store_pairs(api, store_dir: Path, *, pairs: int, k: int, seed: int, prefix: str = "s") -> dict:
+    """As a trainer does: write ``2 * pairs`` random segments (``{prefix}0 …``) to the
+    store in ``store_dir``, register them and the pairs (2i, 2i+1), each needing ``k``
+    judgements, through ``api`` (a :class:`server.client.ApiClient` with an admin token).
+    Returns the segments by id."""
+    import numpy as np
+
+    from server.store import SegmentStore
+    from server.store.synthetic import random_segment
+
+    rng = np.random.default_rng(seed)
+    segments = [
+        random_segment(rng, length=12, n_humans=3, episode=i, segment_id=f"{prefix}{i}")
+        for i in range(2 * pairs)
+    ]
+    api.register_stored(segments, SegmentStore(store_dir).write_segments(segments).name)
+    api.register_queries(
+        [
+            {
+                "segment_a": f"{prefix}{2 * i}",
+                "segment_b": f"{prefix}{2 * i + 1}",
+                "required_judgements": k,
+            }
+            for i in range(pairs)
+        ]
+    )
+    return {seg.segment_id: seg for seg in segments}
+
+
 # -- a real `fapl serve` subprocess -------------------------------------------------------
 
 
@@ -333,6 +364,18 @@ def fapl_cli():
 def served():
     """``with served(db_url, tmp_path, *flags) as s``: a real ``fapl serve`` subprocess."""
     return fapl_serve
+
+
+@pytest.fixture
+def private_postgres() -> Iterator[PrivatePostgres]:
+    """A PostgreSQL server of this test's own, started; the test may stop and start it
+    (``private_postgres.stop()``, ``.start()``). Skipped where none can run, failed so
+    under ``CI=true`` (see :mod:`private_postgres`)."""
+    server = private_postgres_or_skip()
+    try:
+        yield server
+    finally:
+        server.close()
 
 
 @pytest.fixture
@@ -420,6 +463,33 @@ def fapl_serve(
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+class Lines:
+    """A process's output lines, read by a thread as they come."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc, self.lines, self._new = proc, [], threading.Condition()
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            with self._new:
+                self.lines.append(line)
+                self._new.notify_all()
+
+    def text(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, needle: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._new:
+            while not any(needle in line for line in self.lines):
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and not self._new.wait(0.2)):
+                    raise AssertionError(f"no {needle!r} in:\n{self.text()}")
+                self._new.wait(min(left, 0.2))
 
 
 # -- every read route, after every accepted write --------------------------------------------

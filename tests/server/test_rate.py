@@ -8,13 +8,10 @@ import subprocess
 import sys
 from collections import Counter
 
-import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, store_pairs
 
 from server.client import ApiClient
-from server.store import SegmentStore
-from server.store.synthetic import random_segment
 from trainer.preference.score import step_scores
 
 PAIRS, K = 6, 2
@@ -30,23 +27,11 @@ def rate(base_url: str, token_file, *extra: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture
 def seeded(db_url, tmp_path, served):
-    with served(db_url, tmp_path) as s:
-        rng = np.random.default_rng(3)
-        segments = [
-            random_segment(rng, length=12, n_humans=3, episode=i, segment_id=f"s{i}")
-            for i in range(2 * PAIRS)
-        ]
-        name = SegmentStore(tmp_path / "store").write_segments(segments).name
+    with served(db_url, tmp_path) as s, ApiClient(s.base_url, s.admin_token) as api:
+        segments = store_pairs(api, tmp_path / "store", pairs=PAIRS, k=K, seed=3)
         token_file = tmp_path / "admin-token"
         token_file.write_text(s.admin_token)
-        with ApiClient(s.base_url, s.admin_token) as api:
-            api.register_stored(segments, name)
-            queries = [
-                {"segment_a": f"s{2 * i}", "segment_b": f"s{2 * i + 1}", "required_judgements": K}
-                for i in range(PAIRS)
-            ]
-            api.register_queries(queries)
-            yield s, api, token_file, {seg.segment_id: seg for seg in segments}
+        yield s, api, token_file, segments
 
 
 def test_synthetic_raters_label_every_pair_as_the_score_says(seeded):

@@ -1,0 +1,175 @@
+"""The deployment's topology without Docker (docker-compose.yml's services, scaled to two):
+two ``fapl serve`` processes and two ``fapl worker`` processes on one PostgreSQL, sharing
+one segment store and one runs directory, with synthetic raters labelling through both
+services at once.
+
+One queued job is claimed by exactly one worker; killed with ``kill -9`` mid-training, its
+job is taken over by the other worker once the lease runs out (never while the first still
+held it), resumed from its checkpoint and finished: the audit log shows one claim, one
+takeover and one ``done``, and no attempt ever overlapped another. Meanwhile the raters on
+both services judge every pair K times, each judgement stored once. (That the resumed run
+is bit-exact is test_worker's; this test is about who runs what, where.)
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import pytest
+from conftest import REPO, Lines, store_pairs
+from sqlalchemy import select
+
+from server.client import ApiClient
+from server.db import Database
+from server.db.models import Assignment
+
+pytestmark = pytest.mark.postgres
+
+PAIRS, K = 20, 2
+# A tiny training run (test_worker's, shorter): the test is about who runs it, not how well.
+JOB = {
+    "humans": 2,
+    "episodes": 6,
+    "num_envs": 2,
+    "demos": 0,
+    "learning_starts": 0,
+    "buffer_capacity": 5_000,
+    "batch_size": 32,
+    "updates_per_step": 0.25,
+    "eval_every": 0,
+    "progress_every": 0.5,
+    "tensorboard": False,
+    "sac": {"hidden_sizes": [32, 32]},
+}
+
+
+def start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "fapl", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=REPO,
+    )
+
+
+def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_path, served):
+    runs = tmp_path / "runs"
+    with (
+        postgres_schema() as url,
+        served(url, tmp_path, "--gold-rate", "0", admin_name="root-a", log_name="a.log") as a,
+        served(url, tmp_path, "--gold-rate", "0", admin_name="root-b", log_name="b.log") as b,
+    ):
+        # The trainer's side: segments into the shared store, registered through one service.
+        api_a, api_b = ApiClient(a.base_url, a.admin_token), ApiClient(b.base_url, b.admin_token)
+        procs: list[subprocess.Popen] = []
+        try:
+            store_pairs(api_a, tmp_path / "store", pairs=PAIRS, k=K, seed=5, prefix="d")
+            job = api_b.create_job("sac", JOB)  # an operator launches through the other one
+
+            tokens = {}
+            for name, srv in (("a", a), ("b", b)):
+                tokens[name] = tmp_path / f"token-{name}"
+                tokens[name].write_text(srv.admin_token)
+            workers = {}
+            for name, srv, token in (("w1", a, tokens["a"]), ("w2", b, tokens["b"])):
+                proc = start(
+                    "worker", "--url", srv.base_url, "--token-file", str(token),
+                    "--runs-dir", str(runs), "--name", name, "--lease", "5", "--heartbeat", "1",
+                    "--poll", "0.3",
+                )  # fmt: skip
+                procs.append(proc)
+                workers[name] = Lines(proc)
+            raters = []
+            for name, srv in (("a", a), ("b", b)):
+                proc = start(
+                    "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
+                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "50",
+                    "--poll", "0.2", "--idle-exit", "3",
+                )  # fmt: skip
+                procs.append(proc)
+                raters.append(proc)
+
+            # Exactly one worker claims the job; the other keeps polling, claiming nothing.
+            deadline = time.monotonic() + 60
+            while (running := api_a.get_job(job.id)).status != "running":
+                assert time.monotonic() < deadline, running
+                time.sleep(0.2)
+            first = running.worker
+            other = "w2" if first == "w1" else "w1"
+            assert running.attempt == 1
+            workers[first].wait_for("holds", 90)  # its child has the job directory
+            assert f"job {job.id}" not in workers[other].text()
+            assert api_b.get_job(job.id).worker == first  # both services see the same owner
+
+            # kill -9 the worker that runs it: its child stops (a checkpoint if it was
+            # training); nobody takes the job over while its lease lasts, then the other
+            # worker does, and its child trains once the first child is gone.
+            killed = procs[["w1", "w2"].index(first)]
+            killed.send_signal(signal.SIGKILL)
+            killed.wait(timeout=10)
+            workers[other].wait_for(f"job {job.id} (sac, attempt 2)", 60)
+            deadline = time.monotonic() + 180
+            while (done := api_b.get_job(job.id)).status != "done":
+                assert done.status == "running" and time.monotonic() < deadline, done
+                time.sleep(0.3)
+            assert done.worker == other and done.attempt == 2, done
+
+            # The raters on both services finish: every pair judged K times, once each.
+            acknowledged = 0
+            for proc in raters:
+                out, _ = proc.communicate(timeout=90)
+                assert proc.returncode == 0, out
+                acknowledged += int(re.search(r"stored (\d+) judgements", out).group(1))
+            rows, _ = api_b.judgements(limit=1000)
+            assert acknowledged == len(rows) == PAIRS * K
+            assert len({(r["query_id"], r["rater_id"]) for r in rows}) == len(rows)
+            assert set(Counter(r["query_id"] for r in rows).values()) == {K}
+
+            # The job's history: created, claimed by one, taken over by the other after the
+            # lease ran out (not before), done by the second attempt. One runner at a time.
+            entries = []
+            cursor = 0
+            while page := api_a._json("GET", "/audit", params={"after": cursor, "limit": 500})[
+                "entries"
+            ]:
+                entries += page
+                cursor = page[-1]["id"]
+            history = [e for e in entries if e["target"] == f"run:{job.id}"]
+            actions = [e["action"] for e in history]
+            assert actions == ["job.create", "job.claim", "job.takeover", "run.status"], history
+            claim, takeover = history[1], history[2]
+            assert claim["details"] == {"worker": first, "attempt": 1}
+            assert takeover["details"] == {"worker": other, "attempt": 2, "took_over_from": first}
+            assert history[3]["details"] == {"status": "done"}
+            # One training process at a time in the job's directory: each one released it
+            # before the next took it.
+            log = (runs / f"job-{job.id}" / "train.log").read_text()
+            turns = re.findall(r"training process (\d+) (holds|releases) ", log)
+            assert [what for _, what in turns] == ["holds", "releases"] * 2, log
+            assert turns[0][0] == turns[1][0] != turns[2][0] == turns[3][0], turns
+        finally:
+            for client in (api_a, api_b):
+                client.close()
+            for proc in procs:
+                if proc.poll() is None:
+                    proc.terminate()
+                    try:
+                        proc.communicate(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.communicate()
+        db = Database(url)
+        try:
+            with db.read() as session:
+                leased = session.scalars(
+                    select(Assignment.query_id).where(Assignment.state == "leased")
+                ).all()
+            assert leased == []  # no lease left behind
+        finally:
+            db.dispose()
