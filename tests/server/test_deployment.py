@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from datetime import datetime
 
 import pytest
 from conftest import REPO, Lines, store_pairs
@@ -34,7 +35,7 @@ PAIRS, K = 20, 2
 # A tiny training run (test_worker's, shorter): the test is about who runs it, not how well.
 JOB = {
     "humans": 2,
-    "episodes": 6,
+    "episodes": 2,
     "num_envs": 2,
     "demos": 0,
     "learning_starts": 0,
@@ -85,16 +86,6 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
                 )  # fmt: skip
                 procs.append(proc)
                 workers[name] = Lines(proc)
-            raters = []
-            for name, srv in (("a", a), ("b", b)):
-                proc = start(
-                    "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
-                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "50",
-                    "--poll", "0.2", "--idle-exit", "3",
-                )  # fmt: skip
-                procs.append(proc)
-                raters.append(proc)
-
             # Exactly one worker claims the job; the other keeps polling, claiming nothing.
             deadline = time.monotonic() + 60
             while (running := api_a.get_job(job.id)).status != "running":
@@ -107,12 +98,24 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             assert f"job {job.id}" not in workers[other].text()
             assert api_b.get_job(job.id).worker == first  # both services see the same owner
 
+            # Raters on both services label while the job changes hands.
+            raters = []
+            for name, srv in (("a", a), ("b", b)):
+                proc = start(
+                    "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
+                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "50",
+                    "--poll", "0.2", "--idle-exit", "3",
+                )  # fmt: skip
+                procs.append(proc)
+                raters.append(proc)
+
             # kill -9 the worker that runs it: its child stops (a checkpoint if it was
             # training); nobody takes the job over while its lease lasts, then the other
             # worker does, and its child trains once the first child is gone.
             killed = procs[["w1", "w2"].index(first)]
             killed.send_signal(signal.SIGKILL)
             killed.wait(timeout=10)
+            lease_end = api_b.get_job(job.id).lease_expires_at  # no heartbeat renews it now
             workers[other].wait_for(f"job {job.id} (sac, attempt 2)", 60)
             deadline = time.monotonic() + 180
             while (done := api_b.get_job(job.id)).status != "done":
@@ -146,6 +149,7 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             claim, takeover = history[1], history[2]
             assert claim["details"] == {"worker": first, "attempt": 1}
             assert takeover["details"] == {"worker": other, "attempt": 2, "took_over_from": first}
+            assert datetime.fromisoformat(takeover["at"].replace("Z", "+00:00")) >= lease_end
             assert history[3]["details"] == {"status": "done"}
             # One training process at a time in the job's directory: each one released it
             # before the next took it.
