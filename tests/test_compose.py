@@ -35,7 +35,7 @@ def _read_variables() -> dict[str, str]:
     out = {f.metadata["env"]: "server.settings" for f in dataclasses.fields(Settings)}
     for module, names in (
         (server.export.pseudonyms, ("FAPL_PSEUDONYM_SALT",)),
-        (trainer.worker, ("FAPL_URL", "FAPL_TOKEN")),
+        (trainer.worker, ("FAPL_URL", "FAPL_TOKEN", "FAPL_STORE_DIR")),
         (trainer.preference.rate, ("FAPL_URL",)),
     ):
         source = inspect.getsource(module)
