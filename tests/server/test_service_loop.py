@@ -105,12 +105,12 @@ def test_a_fapl_job_learns_from_the_services_raters(service, tmp_path):
         out = second.communicate(timeout=60)[0] if second is not None else ""
         raters.send_signal(signal.SIGINT)
         rated, _ = raters.communicate(timeout=60)
+    log = (runs / f"job-{job['id']}" / "train.log").read_text()
+    assert done["status"] == "done", f"{done}\n{out}\n{log}\n{rated}"
     assert "resuming from its checkpoint" in out, out
     assert done["worker"] == "b" and done["attempt"] == 2, done
-    log = (runs / f"job-{job['id']}" / "train.log").read_text()
     assert "pairs labelled" in log.split("resumed", 1)[1], log  # the round it was killed in
-    assert done["status"] == "done", (done, out, rated)
-    assert "asked 4 pairs" in out or "waiting for judgements" in out or "round" in out, out
+    assert "asked 4 pairs" in log, log
 
     run_dir = runs / f"job-{job['id']}"
     ckpt = load_checkpoint(run_dir)
@@ -120,14 +120,17 @@ def test_a_fapl_job_learns_from_the_services_raters(service, tmp_path):
     used = state["judgements"]
     stored = _run_judgements(c, job["id"])
     assert stored, (out, rated)
-    # every judgement the trainer read is the service's, once, in id order
-    ids = [j["id"] for j in used]
-    assert ids == sorted(set(ids)) and set(ids) <= {j["id"] for j in stored}
-    assert state["source"]["cursor"] == max(j["id"] for j in stored)
-    assert len(used) == len(stored)  # it polled up to the last one before the run ended
     assert state["rounds"] >= 1 and state["labels_used"] >= 4
     labelled = state["labelled"]
     assert labelled and state["pending"] == {}
+    # every judgement the trainer read is the service's, once, in id order
+    ids = [j["id"] for j in used]
+    assert ids == sorted(set(ids)) and set(ids) <= {j["id"] for j in stored}
+    cursor = state["source"]["cursor"]
+    assert set(ids) == {j["id"] for j in stored if j["id"] <= cursor}  # none skipped
+    # after its last poll only its final round's pairs can still have been judged
+    final_round = {int(q) for q, key in state["source"]["keys"].items() if key not in labelled}
+    assert {j["query_id"] for j in stored if j["id"] > cursor} <= final_round
 
     # each label is the mean of the two raters' answers on the published segments, which
     # replay from the store exactly (two deterministic raters: the same answer each)

@@ -84,6 +84,7 @@ def test_publish_request_poll_resume_withdraw(service):
     # withdrawn pairs are offered to nobody
     source.request([Pair("p4", ids[0], ids[7])])
     assert source.withdraw(["p4"]) == 1
+    assert source.withdraw(["p0"]) == 0  # fully judged meanwhile: left as it is
     for cfg in raters(s, api, 1, "after"):
         assert rate_loop(cfg) == 1  # p3's second judgement (K = 2); p4 is never offered
     assert [j.pair for j in source.poll()] == ["p3", "p3"]

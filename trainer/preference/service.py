@@ -137,12 +137,18 @@ class ServiceSource:
         return out
 
     def withdraw(self, keys: Sequence[str]) -> int:
-        """Cancel the open queries of ``keys`` (no longer useful); returns how many."""
+        """Cancel the open queries of ``keys`` (no longer useful); returns how many. A query
+        that is closed meanwhile (fully judged, or cancelled before) is left as it is."""
+        from server.client import Conflict
+
         wanted = set(keys)
         n = 0
         for qid, key in self._keys.items():
             if key in wanted:
-                self.api.cancel_query(qid)
+                try:
+                    self.api.cancel_query(qid)
+                except Conflict:  # closed since: its judgements still come through poll()
+                    continue
                 n += 1
         return n
 
