@@ -10,11 +10,14 @@ assuming: SAC's ``matmul_precision`` (:mod:`trainer.sac`), the reward ensemble's
   On x86 that needs AVX512-BF16 or AMX (Zen 4, Sapphire Rapids); an AVX2-only CPU (e.g. AMD
   EPYC Rome/Milan) has neither, and oneDNN then refuses to build the kernel at all
   ("could not create a primitive descriptor"), while aten's bfloat16 matmul only emulates
-  it -- slower than float32 *and* rounded, so it is never worth choosing.
+  it -- slower than float32 *and* rounded, so it is never worth choosing. An AVX-512 CPU
+  without AVX512-BF16 (Skylake to Ice Lake Xeons) is the third kind: oneDNN does build the
+  kernel there, emulating bf16 with AVX-512 instructions, so on x86 the answer also needs
+  one of the two flags.
 
-The probe is a real call on a tiny matrix, not a reading of CPU flags, so it also answers
-for a torch build without oneDNN or a CPU this module has never heard of; the flags are
-reported beside it (:func:`fapl.machine.cpu_info`) to explain the answer.
+The probe is a real call on a tiny matrix, not only a reading of CPU flags, so it also
+answers for a torch build without oneDNN or a CPU this module has never heard of; the flags
+are reported beside it (:func:`fapl.machine.cpu_info`) to explain the answer.
 
 Choices that follow from the answers: ``backend="auto"`` picks oneDNN only where it runs in
 the asked precision; asking explicitly for bfloat16 without native support, or for oneDNN
@@ -31,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import platform
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -38,7 +42,18 @@ import torch
 
 from fapl.machine import cpu_info
 
-__all__ = ["Capabilities", "capabilities", "detect", "forced", "require_bf16", "require_onednn"]
+#: x86 CPU flags of hardware bfloat16 matrix products.
+X86_BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+
+__all__ = [
+    "X86_BF16_FLAGS",
+    "Capabilities",
+    "capabilities",
+    "detect",
+    "forced",
+    "require_bf16",
+    "require_onednn",
+]
 
 
 @dataclass(frozen=True)
@@ -78,9 +93,14 @@ def detect() -> Capabilities:
     """Probe this machine once (cached for the process)."""
     info = cpu_info()
     onednn = _linear_runs(torch.float32)
+    flags = set(info["cpu_flags"])  # type: ignore[arg-type]
+    # On x86 a kernel that runs is not yet native: on AVX-512 CPUs without AVX512-BF16
+    # (Skylake .. Ice Lake Xeons) oneDNN builds its bf16 kernels anyway, converting in
+    # software -- slower than float32. There the flags decide; elsewhere the probe does.
+    hardware = platform.machine() not in ("x86_64", "AMD64") or bool(X86_BF16_FLAGS & flags)
     return Capabilities(
         onednn=onednn,
-        bf16=onednn and _linear_runs(torch.bfloat16),
+        bf16=onednn and hardware and _linear_runs(torch.bfloat16),
         cpu_model=str(info["cpu_model"]),
         cpu_flags=tuple(info["cpu_flags"]),  # type: ignore[arg-type]
     )

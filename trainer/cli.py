@@ -225,8 +225,8 @@ def register(subparsers: Any) -> None:
     g.add_argument("--oversample", type=int, help="candidate pairs drawn per query kept (10)")
     g.add_argument(
         "--rater",
-        help="judgement source: synthetic | service (the labelling service's raters, with "
-        "the operator token in FAPL_TOKEN) (synthetic)",
+        help="judgement source: synthetic | service, the labelling service's raters with "
+        "the operator token in FAPL_TOKEN (synthetic)",
     )
     g.add_argument("--service-url", dest="service_url", help="--rater service: the service's URL")
     g.add_argument(

@@ -107,7 +107,7 @@ def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
     np.testing.assert_allclose(eb["rewards"], expect, atol=1e-5)
     # the labelled segments' inputs are the buffer rows of their episode
     seg_id = reward.lab_ids[0]
-    episode, start = (int(x) for x in seg_id[2:].split("/"))
+    episode, start = (int(x) for x in seg_id[2:].split("."))
     rows = np.flatnonzero(eb["episode"] == episode)
     rows = rows[np.argsort(eb["step"][rows])][start : start + cfg.segment_length]
     feats = np.concatenate([eb["obs"][rows], eb["actions"][rows]], axis=1)
@@ -115,7 +115,7 @@ def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
     # the demonstrations' segments stay candidates, their inputs the demonstrations' rows
     assert reward.recorder.fixed
     for seg in reward.recorder.fixed:
-        episode, start = (int(x) for x in seg.segment_id[2:].split("/"))
+        episode, start = (int(x) for x in seg.segment_id[2:].split("."))
         rows = np.flatnonzero(eb["episode"] == episode)
         assert (eb["source"][rows] == Source.EXPERT).all()
         rows = rows[np.argsort(eb["step"][rows])][start : start + cfg.segment_length]
