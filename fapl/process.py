@@ -7,7 +7,7 @@ import signal
 import threading
 import time
 
-__all__ = ["exit_with_parent"]
+__all__ = ["default_sigint", "exit_with_parent"]
 
 
 def exit_with_parent(poll_s: float = 0.5) -> None:
@@ -26,3 +26,9 @@ def exit_with_parent(poll_s: float = 0.5) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def default_sigint() -> None:
+    """A ``preexec_fn``: the child takes SIGINT as Ctrl-C from a terminal, even when this
+    process inherited it ignored (a job a non-interactive shell put in the background)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -15,7 +15,7 @@ One command that leaves a newcomer with a working service to look at and label:
    (``<dir>/run-demo/episode.gif``: a name of its own, so that it never replaces what
    ``fapl demo --out <dir>/demo`` wrote);
 5. on first use, creates a rater account (its token in ``<dir>/rater-token``);
-6. on first use, queues a small demo FAPL job (:data:`DEMO_JOB`) labelled by the service's
+6. on first use, queues a small demo FAPL job (``fapl.run.DEMO_JOB``) labelled by the service's
    raters: the local worker runs it, and once its demonstrations and curious exploration
    are done (a few minutes) its pairs join the demo pairs in the raters' queue, and every
    round of judgements refits its reward (``--no-demo-job`` leaves it out);
@@ -531,7 +531,9 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
         return fapl_main(serve + ["--ui-url", ui.url, "--public-url", ui.public_url])
     finally:
         if raters is not None and raters.poll() is None:
-            raters.send_signal(signal.SIGINT)  # each rater stops after its current pair
+            # each rater stops after its current pair (SIGTERM: fapl rate takes it as
+            # Ctrl-C, and unlike SIGINT it is never inherited ignored)
+            raters.send_signal(signal.SIGTERM)
             try:
                 raters.wait(timeout=20)
             except subprocess.TimeoutExpired:

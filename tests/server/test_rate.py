@@ -11,6 +11,7 @@ from collections import Counter
 import pytest
 from conftest import REPO, store_pairs
 
+from fapl.process import default_sigint
 from server.client import ApiClient
 from trainer.preference.score import step_scores
 
@@ -70,6 +71,7 @@ def test_ctrl_c_stops_every_rater_process(seeded, tmp_path):
         [sys.executable, "-m", "fapl", "rate", "--url", s.base_url, "--token-file",
          str(token_file), "--synthetic", "2", "--poll", "0.2", "--skip", "1e9"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        preexec_fn=default_sigint,  # Ctrl-C as from a terminal, also in a background job
     )  # fmt: skip
     time.sleep(6)  # both raters are up, skipping every pair and waiting for new ones
     assert proc.poll() is None

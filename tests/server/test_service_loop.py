@@ -23,6 +23,7 @@ import pytest
 from conftest import REPO
 from test_worker import V, wait_for, worker
 
+from fapl.process import default_sigint
 from server.store import SegmentStore
 from trainer.checkpoint import load_checkpoint
 from trainer.config import TrainConfig
@@ -84,6 +85,7 @@ def test_a_fapl_job_learns_from_the_services_raters(service, tmp_path):
         [sys.executable, "-m", "fapl", "rate", "--url", s.base_url, "--token-file",
          str(token_file), "--synthetic", "2", "--poll", "0.2", "--think-ms", "1000"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        preexec_fn=default_sigint,  # Ctrl-C as from a terminal, also in a background job
     )  # fmt: skip
     runs = tmp_path / "runs"
     store = ("--store", str(store_dir), "--lease", "5", "--heartbeat", "1")

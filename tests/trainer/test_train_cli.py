@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from fapl.cli import main
+from fapl.process import default_sigint
 from trainer.config import TrainConfig
 from trainer.logging import WALL_CLOCK_KEYS, read_metrics
 
@@ -149,12 +150,6 @@ SIGNAL_RUN = [
 FAPL = str(Path(sys.executable).with_name("fapl"))
 
 
-def _default_sigint() -> None:
-    # A shell's background job inherits SIGINT ignored, and fapl keeps an ignored signal
-    # ignored; this child gets Ctrl-C as from a terminal.
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def _tensors(state, prefix=""):
     """Every tensor of a nested state dict, by path."""
     if isinstance(state, torch.Tensor):
@@ -179,7 +174,7 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_uninterrupted_run(tmp_p
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        preexec_fn=_default_sigint,
+        preexec_fn=default_sigint,
     )
     lines: queue.Queue = queue.Queue()
     reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True)

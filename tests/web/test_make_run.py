@@ -13,6 +13,8 @@ from pathlib import Path
 
 from webfixtures import *  # noqa: F403  (the fixtures: see webfixtures.py)
 
+from fapl.process import default_sigint
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -25,6 +27,7 @@ def start_fapl_run(tmp_path, log_name: str, *extra: str, runs: str = "runs"):
             [sys.executable, "-m", "fapl", "run", "--dir", str(tmp_path / runs),
              "--api-port", "0", "--episodes", "1", *extra],
             cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+            preexec_fn=default_sigint,  # Ctrl-C as from a terminal, also in a background job
         )  # fmt: skip
     deadline = time.monotonic() + 240
     while not re.search(r"listening on (\S+)", text := log.read_text()):

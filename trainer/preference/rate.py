@@ -273,9 +273,9 @@ def _handle(args: argparse.Namespace) -> int:
         stopped = False
     except KeyboardInterrupt:  # stop every rater: each finishes (or drops) its current pair
         stopped = True
-        for proc in procs:
-            if proc.is_alive() and proc.pid is not None:
-                os.kill(proc.pid, signal.SIGINT)
+        for proc in procs:  # SIGTERM, which a rater takes as Ctrl-C: SIGINT may be ignored
+            if proc.is_alive() and proc.pid is not None:  # (a shell's background job)
+                os.kill(proc.pid, signal.SIGTERM)
         for proc in procs:
             if proc.pid is None:  # never started
                 continue
