@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
+import httpx
 import pytest
 from private_postgres import PrivatePostgres, private_postgres_or_skip
 from sqlalchemy import create_engine, inspect, select, text
@@ -535,3 +536,16 @@ def read_every_route(api: Api) -> int:
 def read_everything():
     """``read_everything(api)``: every read route answers (see :func:`read_every_route`)."""
     return read_every_route
+
+
+@pytest.fixture
+def service(db_url: str, tmp_path: Path, served) -> Iterator[tuple[Served, httpx.Client, Path]]:
+    """A served service, an admin client of it and a file holding the admin token (what
+    ``fapl worker --token-file`` reads). Modules with a ``service`` fixture of their own
+    use theirs."""
+    with served(db_url, tmp_path) as s:
+        token_file = tmp_path / "token"
+        token_file.write_text(s.admin_token)
+        headers = {"Authorization": f"Bearer {s.admin_token}"}
+        with httpx.Client(base_url=s.base_url, headers=headers, timeout=30) as c:
+            yield s, c, token_file

@@ -17,7 +17,6 @@ import subprocess
 import sys
 import time
 
-import httpx
 import numpy as np
 import pytest
 from conftest import REPO
@@ -55,16 +54,6 @@ TINY_FAPL = {
     "raters_per_pair": 2,
     "poll_every": 0.2,
 }
-
-
-@pytest.fixture
-def service(db_url, tmp_path, served):
-    with served(db_url, tmp_path) as s:
-        token_file = tmp_path / "token"
-        token_file.write_text(s.admin_token)
-        headers = {"Authorization": f"Bearer {s.admin_token}"}
-        with httpx.Client(base_url=s.base_url, headers=headers, timeout=30) as c:
-            yield s, c, token_file
 
 
 def _run_judgements(c, run_id):
@@ -164,15 +153,11 @@ def cfg_fov(cfg):
     return make_config(cfg.preset).fov
 
 
-def test_a_service_job_needs_a_worker_with_a_store(tmp_path, served):
-    # not a database matter: SQLite only
-    with served(f"sqlite:///{tmp_path / 'fapl.sqlite3'}", tmp_path) as s:
-        token_file = tmp_path / "token"
-        token_file.write_text(s.admin_token)
-        headers = {"Authorization": f"Bearer {s.admin_token}"}
-        with httpx.Client(base_url=s.base_url, headers=headers, timeout=30) as c:
-            job = c.post(f"{V}/jobs", json={"kind": "fapl", "config": TINY_FAPL}).json()
-            proc = worker(s.base_url, token_file, tmp_path / "runs", "--once")
-            out, _ = proc.communicate(timeout=120)
-            failed = c.get(f"{V}/jobs/{job['id']}").json()
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # not a database matter
+def test_a_service_job_needs_a_worker_with_a_store(service, tmp_path):
+    s, c, token_file = service
+    job = c.post(f"{V}/jobs", json={"kind": "fapl", "config": TINY_FAPL}).json()
+    proc = worker(s.base_url, token_file, tmp_path / "runs", "--once")
+    out, _ = proc.communicate(timeout=120)
+    failed = c.get(f"{V}/jobs/{job['id']}").json()
     assert failed["status"] == "failed" and "--store" in failed["message"], (failed, out)

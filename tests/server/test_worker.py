@@ -8,7 +8,6 @@ import subprocess
 import sys
 import time
 
-import httpx
 import pytest
 from conftest import REPO
 
@@ -48,16 +47,6 @@ def wait_for(client, job_id, statuses, timeout=180):
             return job
         time.sleep(0.5)
     raise AssertionError(f"job {job_id} never became {statuses}: {job}")
-
-
-@pytest.fixture
-def service(db_url, tmp_path, served):
-    with served(db_url, tmp_path) as s:
-        token_file = tmp_path / "token"
-        token_file.write_text(s.admin_token)
-        headers = {"Authorization": f"Bearer {s.admin_token}"}
-        with httpx.Client(base_url=s.base_url, headers=headers, timeout=30) as c:
-            yield s, c, token_file
 
 
 def test_a_worker_runs_a_queued_job_to_done_and_fails_a_bad_one(service, tmp_path):
