@@ -24,8 +24,8 @@ reward function changes, :meth:`ReplayBuffer.sample` refuses unlabelled rows, an
 apart from truncations so that time-outs bootstrap. When a buffer is full the oldest rows are
 overwritten (ring), like Stable-Baselines3's buffers; size EB for the whole run to keep all.
 
-A reward function (:data:`RewardFn`) maps numpy chunks ``(obs (n, D), actions (n, A),
-next_obs (n, D), events: Events) -> rewards (n,)``; :func:`handcrafted_reward` builds the
+A reward function (:class:`trainer.reward.RewardFn`) maps numpy chunks ``(obs (n, D), actions
+(n, A), next_obs (n, D), events: Events) -> rewards (n,)``; :func:`handcrafted_reward` builds the
 paper's Eq. 1 over the stored events with a scenario config's constants (its discomfort
 distance, penalties; envsim keeps the rules), so expert rows can be labelled by it too.
 """
@@ -41,12 +41,11 @@ import torch
 
 from envsim.events import reward_of_events
 from envsim.scenarios import CrowdNavConfig, FaplConfig
+from trainer.reward import Events, RewardFn
 
 __all__ = [
     "Source",
-    "Events",
     "ReplayBatch",
-    "RewardFn",
     "ReplayBuffer",
     "sample_union",
     "handcrafted_reward",
@@ -65,19 +64,6 @@ class Source(enum.IntEnum):
     POLICY = 3  # rollouts of the policy being trained (Algorithm 3)
 
 
-class Events(NamedTuple):
-    """Per-step events of a chunk of rows (numpy arrays, shape (n,)) handed to reward functions."""
-
-    collision: np.ndarray  # bool
-    goal: np.ndarray  # bool
-    min_distance: np.ndarray  # float32, m
-    terminated: np.ndarray  # bool
-    truncated: np.ndarray  # bool
-    source: np.ndarray  # int8 (Source)
-    episode: np.ndarray  # int64
-    step: np.ndarray  # int32
-
-
 class ReplayBatch(NamedTuple):
     """A sampled minibatch as torch tensors (float32 unless noted)."""
 
@@ -88,8 +74,6 @@ class ReplayBatch(NamedTuple):
     terminations: torch.Tensor  # (B,) 0/1: no bootstrap
     truncations: torch.Tensor  # (B,) 0/1: time-out (still bootstraps)
 
-
-RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray, Events], np.ndarray]
 
 _EVENT_COLUMNS = (
     "collision",
@@ -469,7 +453,7 @@ def sample_union(
 # ----------------------------------------------------------------------------- rewards
 def handcrafted_reward(env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
     """The paper's Eq. 1 over the stored events with ``env_config``'s constants, as a
-    :data:`RewardFn` giving (n,) float32 (the ``fapl`` preset's reward).
+    :class:`~trainer.reward.RewardFn` giving (n,) float32 (the ``fapl`` preset's reward).
 
     ``collision_penalty`` (-0.25) on collision; else ``(d - discomfort_dist) *
     discomfort_penalty_factor`` (``-0.1 + d/2`` with the defaults) if the closest surface
@@ -482,7 +466,7 @@ def handcrafted_reward(env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
 
 def crowdnav_reward(env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
     """vita-epfl/CrowdNav's reward (the ``crowdnav`` preset's) over the stored events with
-    ``env_config``'s constants, as a :data:`RewardFn` giving (n,) float32.
+    ``env_config``'s constants, as a :class:`~trainer.reward.RewardFn` giving (n,) float32.
 
     Time-out 0 (even with a collision on that step); else collision ``collision_penalty``;
     else goal ``success_reward``; else ``(d - discomfort_dist) * discomfort_penalty_factor *

@@ -35,14 +35,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from envsim.scenarios import CrowdNavConfig, FaplConfig, make_config
 from trainer.buffers import (
-    Events,
     ReplayBatch,
     ReplayBuffer,
     Source,
@@ -52,6 +51,10 @@ from trainer.buffers import (
 from trainer.demos import Demonstration, load_demonstrations, to_transitions
 from trainer.entropy import EntropyConfig, StateEntropyReward
 from trainer.obs import ObsSpec
+from trainer.reward import Events
+
+if TYPE_CHECKING:
+    from trainer.config import TrainConfig
 
 __all__ = [
     "Destination",
@@ -85,8 +88,8 @@ def destination(reward: str, online_episode: int, temporary_episodes: int) -> De
     return Destination("EB", Source.POLICY)
 
 
-def demonstrations_for(cfg: Any, seed: int) -> list[Demonstration]:
-    """The demonstrations a run starts with (``cfg``: a :class:`trainer.config.TrainConfig`).
+def demonstrations_for(cfg: TrainConfig, seed: int) -> list[Demonstration]:
+    """The demonstrations a run starts with (``cfg``: the run's config).
 
     ``demos_from`` set: recorded demonstrations loaded from there (at most ``demos`` of
     them when ``demos`` > 0); else ``demos`` scripted-expert episodes generated with
@@ -164,7 +167,7 @@ def _events(collision, goal, min_distance, terminated, truncated, source, episod
 
 
 class HandcraftedReward:
-    """The env's Eq. 1 as a buffer label: every row's reward is
+    """The env's Eq. 1 as a training reward (:class:`trainer.reward.Reward`): every row's reward is
     :func:`trainer.buffers.handcrafted_reward` of its stored events (demonstrations too),
     with the constants of the run's scenario config ``env_config``.
     """
@@ -179,7 +182,9 @@ class HandcraftedReward:
         for b in buffers:
             b.relabel(self.fn)
 
-    def label(self, obs, actions, next_obs, **events: Any) -> np.ndarray:
+    def label(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, **events: np.ndarray
+    ) -> np.ndarray:
         """Rewards (n,) float32 for new rows with the buffer's event columns as keywords."""
         return self.fn(obs, actions, next_obs, _events(**events))
 
@@ -217,7 +222,8 @@ def _gather(buffers: Sequence[ReplayBuffer], idx: np.ndarray, columns: Sequence[
 
 
 class EntropyReward:
-    """Curious exploration's reward: the k-NN state entropy of s_{t+1} (Eq. 6), per minibatch.
+    """Curious exploration's training reward (:class:`trainer.reward.Reward`): the k-NN state
+    entropy of s_{t+1} (Eq. 6), per minibatch.
 
     For each update a minibatch is drawn uniformly from EB U B (labelled or not: the
     reward is computed, not read) and rewarded with
@@ -246,7 +252,9 @@ class EntropyReward:
     def prepare(self, buffers: Sequence[ReplayBuffer]) -> None:
         """Nothing to label: the reward is computed for each minibatch."""
 
-    def label(self, obs, actions, next_obs, **events: Any) -> None:
+    def label(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, **events: np.ndarray
+    ) -> None:
         return None
 
     def sample(
@@ -295,8 +303,9 @@ class EntropyReward:
         self.fn.load_state_dict(state)
 
 
-def make_reward(cfg: Any, spec: ObsSpec) -> HandcraftedReward | EntropyReward:
-    """The reward object of ``cfg.reward``: :class:`HandcraftedReward` or :class:`EntropyReward`."""
+def make_reward(cfg: TrainConfig, spec: ObsSpec) -> HandcraftedReward | EntropyReward:
+    """The training reward (:class:`trainer.reward.Reward`) of ``cfg.reward``:
+    :class:`HandcraftedReward` or :class:`EntropyReward`."""
     if cfg.reward == "handcrafted":
         # the run's env: trainer.train builds CrowdVectorEnv(num_envs, preset, humans)
         return HandcraftedReward(make_config(cfg.preset, humans=cfg.humans))

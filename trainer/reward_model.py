@@ -35,8 +35,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from trainer import capability
-from trainer.buffers import Events, RewardFn
 from trainer.mlp import StackedMLP
+from trainer.reward import Events, RewardFn
 
 __all__ = ["RewardEnsemble", "choose_backend"]
 
@@ -220,7 +220,7 @@ class RewardEnsemble(nn.Module):
         return out
 
     def as_reward_fn(self, *, precision: str = "fp32", chunk_size: int = 4096) -> RewardFn:
-        """A :data:`trainer.buffers.RewardFn` for ``ReplayBuffer.relabel``: r = mean_m r_m(s, a)."""
+        """A :class:`trainer.reward.RewardFn` for ``ReplayBuffer.relabel``: r = mean_m r_m(s, a)."""
         choose_backend("auto", precision)  # refuse what cannot run now, not mid-relabel
 
         def reward_fn(

@@ -79,6 +79,7 @@ from trainer.hybrid import (
 from trainer.logging import MetricLogger, ProgressBar
 from trainer.obs import ObsSpec
 from trainer.preference.loop import PREFERENCE_ALGOS, PreferenceReward
+from trainer.reward import Reward
 from trainer.sac import SAC
 
 __all__ = [
@@ -324,12 +325,12 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
     spec = ObsSpec(cfg.humans)
     agent = SAC(spec, 2, cfg.sac, seed=seeds["agent"])
     preference = cfg.algo in PREFERENCE_ALGOS
+    pref: PreferenceReward | None = None  # the learnt reward, with its preference rounds
     if preference:
         from envsim.scenarios import make_config
 
-        reward: Any = PreferenceReward(cfg, spec, make_config(cfg.preset).fov)
-    else:
-        reward = make_reward(cfg, spec)
+        pref = PreferenceReward(cfg, spec, make_config(cfg.preset).fov)
+    reward: Reward = make_reward(cfg, spec) if pref is None else pref
     bar = ProgressBar(
         cfg.episodes, enabled=cfg.progress, interval=cfg.progress_every, window=SUCCESS_WINDOW
     )
@@ -382,8 +383,8 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                 f"({time.perf_counter() - t_demos:.1f} s)"
             )
         reward.prepare([eb, b])
-        if preference:
-            reward.add_demonstrations(demos)
+        if pref is not None:
+            pref.add_demonstrations(demos)
         logger = MetricLogger(out, tensorboard=cfg.tensorboard)
         obs, _ = envs.reset()
         loop = LoopState(rng=np.random.default_rng(seeds["loop"]), episode_offset=len(demos))
@@ -475,34 +476,35 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
     waiting_said = [0.0]  # when the last "waiting for judgements" line was shown
 
     def preference_round() -> None:
-        explored = reward.phase == "explore"
-        if reward.waiting:
-            metrics = reward.collect([eb, b], loop.global_step, time.perf_counter() - t0)
+        assert pref is not None
+        explored = pref.phase == "explore"
+        if pref.waiting:
+            metrics = pref.collect([eb, b], loop.global_step, time.perf_counter() - t0)
         else:
-            metrics = reward.run_round([eb, b], loop.global_step, time.perf_counter() - t0)
-            if metrics is None and reward.waiting:
+            metrics = pref.run_round([eb, b], loop.global_step, time.perf_counter() - t0)
+            if metrics is None and pref.waiting:
                 waiting_said[0] = time.monotonic()
                 bar.announce(
-                    f"preference round {reward.rounds + 1}: asked {len(reward.pending)} pairs "
-                    f"({reward.labels_used}/{cfg.labels} labels), each for "
+                    f"preference round {pref.rounds + 1}: asked {len(pref.pending)} pairs "
+                    f"({pref.labels_used}/{cfg.labels} labels), each for "
                     f"{cfg.raters_per_pair} rater{'s' * (cfg.raters_per_pair != 1)}; training "
                     f"goes on while they are judged"
                 )
-        if explored and reward.phase != "explore":
+        if explored and pref.phase != "explore":
             bar.announce(
                 f"curious exploration done at episode {loop.episodes_done}: B moved into EB "
                 f"({len(eb)} transitions); SAC continues on the learnt reward"
             )
-        if metrics is None and reward.waiting and time.monotonic() - waiting_said[0] >= 60:
+        if metrics is None and pref.waiting and time.monotonic() - waiting_said[0] >= 60:
             waiting_said[0] = time.monotonic()
-            problem = f" (the service: {reward.service_error})" if reward.service_error else ""
-            bar.announce(reward.waiting_line() + problem)
+            problem = f" (the service: {pref.service_error})" if pref.service_error else ""
+            bar.announce(pref.waiting_line() + problem)
         if metrics is None:
             return
         logger.log_dict(metrics, loop.global_step)
         line = (
-            f"preference round {reward.rounds}: {reward.labels_used}/{cfg.labels} labels, "
-            f"{len(reward.prefs)} pairs labelled"
+            f"preference round {pref.rounds}: {pref.labels_used}/{cfg.labels} labels, "
+            f"{len(pref.prefs)} pairs labelled"
         )
         if "charts/pref_fit_s" in metrics:
             line += (
@@ -574,8 +576,8 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                         truncated,
                         info,
                     )
-            if preference:  # the rater view of the episodes being collected
-                reward.recorder.observe(
+            if pref is not None:  # the rater view of the episodes being collected
+                pref.recorder.observe(
                     state_before,
                     actions,
                     rewards,
@@ -616,14 +618,16 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             obs = next_obs
 
             # --- preference round (FAPL / APL): query, refit the reward, relabel EB and B
-            if preference and (reward.waiting or reward.due(loop.global_step, loop.episodes_done)):
+            if pref is not None and (
+                pref.waiting or pref.due(loop.global_step, loop.episodes_done)
+            ):
                 preference_round()
 
             # --- SAC updates: updates_per_step per collected transition
             if (
                 loop.global_step >= cfg.learning_starts
                 and len(eb) + len(b) >= cfg.batch_size
-                and (not preference or reward.ready)
+                and (pref is None or pref.ready)
             ):
                 loop.update_credit += int(live.sum()) * cfg.updates_per_step
                 n_updates = int(loop.update_credit)
@@ -671,8 +675,8 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             ):
                 checkpoint()
 
-        if preference:
-            reward.finish()  # withdraw a round still waiting: the run will not read it
+        if pref is not None:
+            pref.finish()  # withdraw a round still waiting: the run will not read it
         final = checkpoint()
         if stop.signum is not None:  # came during the last step's checkpoint: stop here too
             raise TrainingInterrupted(stop.signum, final)
@@ -687,14 +691,12 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             "final_eval": last_eval,
             "best_eval": best_eval,
         }
-        if preference:
+        if pref is not None:
             summary["preference"] = {
-                "labels_used": reward.labels_used,
-                "pairs_labelled": len(reward.prefs),
-                "rounds": reward.rounds,
-                "last_round": {
-                    k.removeprefix("charts/"): v for k, v in reward.last_metrics.items()
-                },
+                "labels_used": pref.labels_used,
+                "pairs_labelled": len(pref.prefs),
+                "rounds": pref.rounds,
+                "last_round": {k.removeprefix("charts/"): v for k, v in pref.last_metrics.items()},
             }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     finally:
@@ -706,7 +708,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
     )
 
 
-def _destination(cfg: TrainConfig, reward: Any, online_episode: int) -> Destination:
+def _destination(cfg: TrainConfig, reward: Reward, online_episode: int) -> Destination:
     """The buffer of an online episode's transitions (the preference loop's phases decide
     for FAPL / APL, :meth:`trainer.preference.loop.PreferenceReward.destination`)."""
     if isinstance(reward, PreferenceReward):
@@ -730,7 +732,7 @@ def _make_buffers(
 
 def _store(
     buf: ReplayBuffer,
-    reward: Any,
+    reward: Reward,
     cfg: TrainConfig,
     loop: LoopState,
     rows: list[int],

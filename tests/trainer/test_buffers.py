@@ -8,7 +8,6 @@ import torch
 
 from envsim.scenarios import make_config
 from trainer.buffers import (
-    Events,
     ReplayBatch,
     ReplayBuffer,
     Source,
@@ -17,6 +16,7 @@ from trainer.buffers import (
     reward_function,
     sample_union,
 )
+from trainer.reward import Events
 
 OBS, ACT = 5, 2
 

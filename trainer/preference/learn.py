@@ -47,8 +47,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from trainer.buffers import Events, RewardFn
 from trainer.preference.segments import event_features
+from trainer.reward import Events, RewardFn
 from trainer.reward_model import RewardEnsemble
 
 __all__ = [

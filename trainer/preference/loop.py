@@ -63,7 +63,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -81,6 +81,9 @@ from trainer.preference.selection import pair_probabilities, select_pairs
 from trainer.preference.source import Judgement, Pair
 from trainer.preference.synthetic import SyntheticSource
 from trainer.reward_model import RewardEnsemble
+
+if TYPE_CHECKING:
+    from trainer.config import TrainConfig
 
 __all__ = ["PREFERENCE_ALGOS", "PoolSegment", "SegmentRecorder", "PreferenceReward"]
 
@@ -249,14 +252,15 @@ def _seeds(seed: int) -> dict[str, int]:
 
 
 class PreferenceReward:
-    """The learnt reward of FAPL / APL, with its preference rounds (module docstring).
+    """The learnt reward of FAPL / APL as a training reward (:class:`trainer.reward.Reward`),
+    with its preference rounds (module docstring).
 
     ``cfg``: the run's :class:`trainer.config.TrainConfig`; ``fov`` the robot's field of
     view (the rater view's wedge)."""
 
     name = "learnt"
 
-    def __init__(self, cfg: Any, spec: ObsSpec, fov: float) -> None:
+    def __init__(self, cfg: TrainConfig, spec: ObsSpec, fov: float) -> None:
         self.cfg = cfg
         self.spec = spec
         self.fov = fov
@@ -355,7 +359,9 @@ class PreferenceReward:
             features = np.concatenate([tr.obs, tr.actions], axis=1)
             self.recorder.add_episode(k, demo.steps, features)
 
-    def label(self, obs, actions, next_obs, **events: Any) -> np.ndarray | None:
+    def label(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, **events: np.ndarray
+    ) -> np.ndarray | None:
         if self.phase == "explore" or not self.fitted:
             return None
         return self.model.predict(obs, actions)
