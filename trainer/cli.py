@@ -22,99 +22,66 @@ Ctrl-C (SIGINT) or SIGTERM: a checkpoint at the end of the current step, then ex
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shlex
 import signal
 import sys
+from dataclasses import Field, fields
 from pathlib import Path
 from typing import Any
 
+from trainer.flags import (
+    GROUPS,
+    RUN,
+    default_of,
+    default_text,
+    flag_of,
+    option,
+    parse_type,
+    show,
+)
+
 __all__ = ["register"]
 
-# option dest -> TrainConfig field (top level); SAC options are listed separately.
-_TOP = (
-    "algo",
-    "reward",
-    "preset",
-    "humans",
-    "episodes",
-    "seed",
-    "num_envs",
-    "buffer_capacity",
-    "batch_size",
-    "learning_starts",
-    "random_steps",
-    "updates_per_step",
-    "demos",
-    "demos_from",
-    "exploration_episodes",
-    "temporary_episodes",
-    "entropy_k",
-    "entropy_reference",
-    "labels",
-    "labels_per_round",
-    "round_every",
-    "segment_length",
-    "segment_pool",
-    "selection",
-    "oversample",
-    "rater",
-    "rater_beta",
-    "rater_gamma",
-    "rater_mistake",
-    "rater_tie",
-    "service_url",
-    "service_run",
-    "service_store",
-    "raters_per_pair",
-    "round_timeout",
-    "round_min_labels",
-    "poll_every",
-    "reward_members",
-    "reward_hidden",
-    "reward_epochs",
-    "heldout_segments",
-    "eval_every",
-    "eval_episodes",
-    "eval_first_case",
-    "out",
-    "first_eval_at",
-    "checkpoint_every",
-    "checkpoint_minutes",
-    "log_every",
-    "torch_threads",
-)
-_SAC = ("gamma", "tau", "encoder", "init_alpha", "hidden_sizes")
-_DISPLAY = ("tensorboard", "progress", "progress_every")
 
-_EPILOG = """\
+def _epilog() -> str:
+    """The epilog of ``fapl train --help``, its defaults read from :class:`TrainConfig`."""
+    from trainer.config import TrainConfig
+
+    d = {f.name: show(default_of(f)) for f in fields(TrainConfig) if flag_of(f) is not None}
+    return f"""\
 stopping and resuming:
   Ctrl-C (SIGINT) or SIGTERM lets the current step finish, writes a checkpoint into
   DIR/checkpoint/ and exits with code 130 (SIGINT) / 143 (SIGTERM), printing the command
   that continues the run; a second Ctrl-C stops at once without one. Checkpoints are also
-  written every --checkpoint-minutes (5) and every --checkpoint-every episodes (1000), and
-  at the end. `fapl train --resume DIR` continues from the checkpoint and gives the same
-  result, bit for bit, as a run that never stopped; with it only --episodes (to extend
-  the run), --checkpoint-minutes, --checkpoint-every, --progress-every, --no-progress,
-  --no-tensorboard and, for --rater service, where the service is (--service-url,
-  --service-store) and --poll-every may be given.
+  written every --checkpoint-minutes ({d["checkpoint_minutes"]}) and every --checkpoint-every episodes
+  ({d["checkpoint_every"]}), and at the end. `fapl train --resume DIR` continues from the checkpoint and
+  gives the same result, bit for bit, as a run that never stopped; with it only --episodes
+  (to extend the run), --checkpoint-minutes, --checkpoint-every, --progress-every,
+  --no-progress, --no-tensorboard and, for --rater service, where the service is
+  (--service-url, --service-store) and --poll-every may be given.
 
 progress:
   on a terminal a bar on stderr; otherwise (a log file, a job runner) a summary line every
-  --progress-every seconds (30). Either way a line announces each phase: demonstrations,
-  warm-up (random actions), training, every evaluation and its result, checkpoints. The
-  first evaluation comes after --first-eval-at episodes (100), then every --eval-every.
+  --progress-every seconds ({d["progress_every"]}). Either way a line announces each phase:
+  demonstrations, warm-up (random actions), training, every evaluation and its result,
+  checkpoints. The first evaluation comes after --first-eval-at episodes ({d["first_eval_at"]}), then
+  every --eval-every.
 """
 
 
-def _sizes(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(t) for t in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated ints like 256,256, got {text!r}"
-        ) from None
+def _flag_fields() -> list[tuple[Field, Any]]:
+    """(field, default) of every option from a config field: TrainConfig's, then the
+    SACConfig ones with TrainConfig's ``sac`` default (which differs from SACConfig's)."""
+    from trainer.config import TrainConfig
+    from trainer.sac_config import SACConfig
+
+    top = [(f, default_of(f)) for f in fields(TrainConfig) if flag_of(f) is not None]
+    sac = next(default_of(f) for f in fields(TrainConfig) if f.name == "sac")
+    nested = [(f, getattr(sac, f.name)) for f in fields(SACConfig) if flag_of(f) is not None]
+    return top + nested
 
 
 def register(subparsers: Any) -> None:
@@ -127,231 +94,28 @@ def register(subparsers: Any) -> None:
             "APL (a reward learnt from preferences of a synthetic rater). Unset options "
             "keep TrainConfig's defaults (in parentheses); see docs/trainer.md."
         ),
-        epilog=_EPILOG,
+        epilog=_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    g = p.add_argument_group("run")
-    g.add_argument(
-        "--algo",
-        help="sac (SAC on --reward) | fapl (Algorithm 3: demonstrations and curious exploration, "
-        "then preference rounds) | apl (preference rounds from a random policy) (sac)",
-    )
-    g.add_argument(
-        "--reward",
-        help="handcrafted (Eq. 1) | entropy (k-NN state entropy) with sac; learnt with fapl / "
-        "apl (handcrafted; fapl / apl: learnt)",
-    )
-    g.add_argument("--preset", help="scenario preset: fapl | crowdnav (fapl)")
-    g.add_argument("--humans", type=int, help="humans per episode (5)")
-    g.add_argument(
-        "--episodes", type=int, help="training episodes (10000; entropy: --exploration-episodes)"
-    )
-    g.add_argument("--seed", type=int, help="seed of everything random (0)")
-    g.add_argument("--out", help="run directory (runs/train)")
-    g.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
-    g.add_argument("--num-envs", dest="num_envs", type=int, help="worlds stepped together (8)")
-    g.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch threads (1)")
-    g = p.add_argument_group("replay and updates")
-    g.add_argument("--buffer-capacity", dest="buffer_capacity", type=int, help="EB rows (1e6)")
-    g.add_argument("--batch-size", dest="batch_size", type=int, help="minibatch size (256)")
-    g.add_argument(
-        "--learning-starts",
-        dest="learning_starts",
-        type=int,
-        help="transitions before the first update (5000)",
-    )
-    g.add_argument(
-        "--random-steps",
-        dest="random_steps",
-        type=int,
-        help="transitions with random actions (default: --learning-starts)",
-    )
-    g.add_argument(
-        "--updates-per-step",
-        dest="updates_per_step",
-        type=float,
-        help="SAC updates per collected transition (1.0)",
-    )
-    g = p.add_argument_group("hybrid experience (Algorithm 1)")
-    g.add_argument("--demos", type=int, help="scripted-expert demonstration episodes (0)")
-    g.add_argument(
-        "--demos-from",
-        dest="demos_from",
-        metavar="DIR",
-        help="recorded demonstrations: segment store dir or JSONL file/dir",
-    )
-    g.add_argument(
-        "--exploration-episodes",
-        dest="exploration_episodes",
-        type=int,
-        help="curious exploration length (3000)",
-    )
-    g.add_argument(
-        "--temporary-episodes",
-        dest="temporary_episodes",
-        type=int,
-        help="first episodes stored in B (1000)",
-    )
-    g.add_argument("--entropy-k", dest="entropy_k", type=int, help="k of the k-NN entropy (5)")
-    g.add_argument(
-        "--entropy-reference",
-        dest="entropy_reference",
-        type=int,
-        help="reference states per k-NN search (16384)",
-    )
-    g = p.add_argument_group("preference learning (--algo fapl | apl; Algorithms 2-3)")
-    g.add_argument("--labels", type=int, help="total queries M over the run (1500)")
-    g.add_argument(
-        "--labels-per-round", dest="labels_per_round", type=int, help="queries per round (50)"
-    )
-    g.add_argument(
-        "--round-every",
-        dest="round_every",
-        type=int,
-        help="transitions between preference rounds (5000)",
-    )
-    g.add_argument(
-        "--segment-length", dest="segment_length", type=int, help="steps per segment (35)"
-    )
-    g.add_argument(
-        "--segment-pool",
-        dest="segment_pool",
-        type=int,
-        help="recent segments kept as query candidates (1000)",
-    )
-    g.add_argument(
-        "--selection", help="query selection: disagreement | uniform | entropy (disagreement)"
-    )
-    g.add_argument("--oversample", type=int, help="candidate pairs drawn per query kept (10)")
-    g.add_argument(
-        "--rater",
-        help="judgement source: synthetic | service, the labelling service's raters with "
-        "the operator token in FAPL_TOKEN (synthetic)",
-    )
-    g.add_argument("--service-url", dest="service_url", help="--rater service: the service's URL")
-    g.add_argument(
-        "--service-run",
-        dest="service_run",
-        type=int,
-        help="--rater service: the run (job id) its pairs and judgements belong to",
-    )
-    g.add_argument(
-        "--service-store",
-        dest="service_store",
-        help="--rater service: the segment store directory the service replays from",
-    )
-    g.add_argument(
-        "--raters-per-pair",
-        dest="raters_per_pair",
-        type=int,
-        help="--rater service: judgements each pair needs, averaged (1)",
-    )
-    g.add_argument(
-        "--round-timeout",
-        dest="round_timeout",
-        type=float,
-        help="--rater service: seconds before a round closes with the pairs answered (600)",
-    )
-    g.add_argument(
-        "--round-min-labels",
-        dest="round_min_labels",
-        type=int,
-        help="--rater service: answered pairs a timed-out round needs to close (1)",
-    )
-    g.add_argument(
-        "--poll-every",
-        dest="poll_every",
-        type=float,
-        help="--rater service: seconds between polls for judgements (2)",
-    )
-    g.add_argument(
-        "--rater-beta", dest="rater_beta", type=float, help="rater rationality, inf: exact (inf)"
-    )
-    g.add_argument(
-        "--rater-gamma", dest="rater_gamma", type=float, help="rater myopic discount (1.0)"
-    )
-    g.add_argument(
-        "--rater-mistake", dest="rater_mistake", type=float, help="rater mistake rate (0.0)"
-    )
-    g.add_argument("--rater-tie", dest="rater_tie", type=float, help="rater tie threshold (0.0)")
-    g.add_argument(
-        "--reward-members", dest="reward_members", type=int, help="reward ensemble size (3)"
-    )
-    g.add_argument(
-        "--reward-hidden", dest="reward_hidden", type=int, help="reward model width (256)"
-    )
-    g.add_argument(
-        "--reward-epochs", dest="reward_epochs", type=int, help="most epochs per refit (50)"
-    )
-    g.add_argument(
-        "--heldout-segments",
-        dest="heldout_segments",
-        type=int,
-        help="held-out segments per scripted behaviour for the Spearman, 0: none (20)",
-    )
-    g = p.add_argument_group("SAC")
-    g.add_argument("--gamma", type=float, help="discount (0.99)")
-    g.add_argument("--tau", type=float, help="Polyak coefficient (0.02)")
-    g.add_argument("--lr", type=float, help="learning rate of actor, critics and alpha (2e-4)")
-    g.add_argument("--init-alpha", dest="init_alpha", type=float, help="initial temperature (1e-3)")
-    g.add_argument("--encoder", help="attention | flat (attention)")
-    g.add_argument(
-        "--hidden-sizes",
-        dest="hidden_sizes",
-        type=_sizes,
-        help="hidden layer widths, e.g. 256,256 (256,256)",
-    )
-    g = p.add_argument_group("evaluation and output")
-    g.add_argument(
-        "--eval-every", dest="eval_every", type=int, help="episodes between evaluations (500)"
-    )
-    g.add_argument(
-        "--first-eval-at",
-        dest="first_eval_at",
-        type=int,
-        help="also evaluate once this many episodes finished, 0: not (100)",
-    )
-    g.add_argument(
-        "--eval-episodes", dest="eval_episodes", type=int, help="test cases per evaluation (100)"
-    )
-    g.add_argument(
-        "--eval-first-case", dest="eval_first_case", type=int, help="first test case (0)"
-    )
-    g.add_argument(
-        "--checkpoint-every",
-        dest="checkpoint_every",
-        type=int,
-        help="episodes between checkpoints, 0: not by episodes (1000)",
-    )
-    g.add_argument(
-        "--checkpoint-minutes",
-        dest="checkpoint_minutes",
-        type=float,
-        help="minutes between checkpoints, 0: not by time (5)",
-    )
-    g.add_argument(
-        "--log-every", dest="log_every", type=int, help="updates between loss logs (1000)"
-    )
-    g.add_argument(
-        "--no-tensorboard",
-        dest="tensorboard",
-        action="store_false",
-        default=None,
-        help="do not write TensorBoard events",
-    )
-    g.add_argument(
-        "--no-progress",
-        dest="progress",
-        action="store_false",
-        default=None,
-        help="no progress output (bar, summary and phase lines)",
-    )
-    g.add_argument(
-        "--progress-every",
-        dest="progress_every",
-        type=float,
-        metavar="SECONDS",
-        help="seconds between summary lines when stderr is not a terminal (30)",
+    groups = {title: p.add_argument_group(title) for title in GROUPS}
+    dests: set[str] = set()
+    for f, default in _flag_fields():
+        fl = flag_of(f)
+        assert fl is not None and f.name not in dests, f.name  # one option per field
+        dests.add(f.name)
+        text = default_text(f, default)
+        help = fl.help if text is None else f"{fl.help} ({text})"
+        if isinstance(default, bool):  # --no-X turns off what is on by default
+            action = "store_false" if default else "store_true"
+            groups[fl.group].add_argument(
+                option(f), dest=f.name, action=action, default=None, help=help
+            )
+        else:
+            groups[fl.group].add_argument(
+                option(f), dest=f.name, type=parse_type(f), metavar=fl.metavar, help=help
+            )
+    groups[RUN].add_argument(
+        "--resume", metavar="DIR", help="continue the run in DIR from its checkpoint"
     )
     p.set_defaults(handler=_handle)
 
@@ -361,20 +125,23 @@ def _error(message: str) -> int:
     return 2
 
 
-def _given(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, Any]:
-    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
-
-
 def build_config(args: argparse.Namespace) -> tuple[Any, bool]:
-    """(TrainConfig, resume?) from parsed options; raises ValueError naming the field."""
-    from trainer.config import RESUMABLE_FIELDS, TrainConfig
-    from trainer.sac import SACConfig
+    """(TrainConfig, resume?) from parsed options; raises ValueError naming the field.
 
-    top = _given(args, _TOP)
-    sac = _given(args, _SAC)
-    if args.lr is not None:
-        sac.update(actor_lr=args.lr, critic_lr=args.lr, alpha_lr=args.lr)
-    display = _given(args, _DISPLAY)
+    Only the options given are set; the others keep TrainConfig's defaults (with
+    ``--resume``: the run's saved values)."""
+    from trainer.config import RESUMABLE_FIELDS, TrainConfig
+
+    top_fields = {f.name for f in fields(TrainConfig)}
+    top: dict[str, Any] = {}
+    sac: dict[str, Any] = {}
+    for f, _ in _flag_fields():
+        value = getattr(args, f.name, None)
+        fl = flag_of(f)
+        if value is None or fl is None:
+            continue
+        given = top if f.name in top_fields else sac
+        given.update(dict.fromkeys((f.name, *fl.sets), value))
     if args.resume is not None:
         path = Path(args.resume) / "config.json"
         if not path.is_file():
@@ -383,25 +150,28 @@ def build_config(args: argparse.Namespace) -> tuple[Any, bool]:
         changed = sorted(k for k in [*top, *sac] if k not in RESUMABLE_FIELDS)
         if changed:
             allowed = ", ".join(_option(f) for f in sorted(RESUMABLE_FIELDS - {"out"}))
+            drop = ", ".join(sorted({_option(c) for c in changed}))
             raise ValueError(
                 f"TrainConfig.{changed[0]} cannot change when resuming (only {allowed} can); "
-                f"drop {', '.join(_option(c) for c in changed)}"
+                f"drop {drop}"
             )
-        return saved.replace(out=str(args.resume), **top, **display), True
-    cfg = (
-        TrainConfig(**top, **display, sac=SACConfig(**sac))
-        if sac
-        else TrainConfig(**top, **display)
-    )
+        return saved.replace(out=str(args.resume), **top), True
+    if sac:  # over TrainConfig's sac default, the one --help shows (not SACConfig's own)
+        default = next(default_of(f) for f in fields(TrainConfig) if f.name == "sac")
+        top["sac"] = dataclasses.replace(default, **sac)
+    cfg = TrainConfig(**top)
     if cfg.demos_from is not None and not Path(cfg.demos_from).exists():
         raise ValueError(f"TrainConfig.demos_from: {cfg.demos_from!r} does not exist")
     return cfg, False
 
 
 def _option(name: str) -> str:
-    return {"progress": "--no-progress", "tensorboard": "--no-tensorboard"}.get(
-        name, "--" + name.replace("_", "-")
-    )
+    """The option that sets config field ``name`` (``--lr`` for the three learning rates)."""
+    for f, _ in _flag_fields():
+        fl = flag_of(f)
+        if fl is not None and name in (f.name, *fl.sets):
+            return option(f)
+    raise ValueError(f"no option sets {name!r}")
 
 
 def _resume_command(out: str) -> str:

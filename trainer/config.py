@@ -20,9 +20,9 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from envsim.scenarios import PRESETS
 from trainer.expert import ExpertConfig
-from trainer.sac import SACConfig
+from trainer.flags import HYBRID, OUTPUT, PREFERENCE, REPLAY, RUN, flag
+from trainer.sac_config import SACConfig
 
 __all__ = ["REWARDS", "ALGOS", "SELECTIONS", "RATERS", "RESUMABLE_FIELDS", "TrainConfig"]
 
@@ -60,6 +60,9 @@ RESUMABLE_FIELDS = frozenset(
 #: Values that reproduce an older trainer's behaviour for fields its config.json lacks
 #: (see :meth:`TrainConfig.from_saved`); fields not listed take their defaults.
 _OLD_BEHAVIOUR = {"first_eval_at": 0}
+#: Training episodes when ``episodes`` is None: the paper's training length (FAPL: after
+#: its exploration).
+TRAINING_EPISODES = 10_000
 
 
 @dataclass(frozen=True)
@@ -67,159 +70,266 @@ class TrainConfig:
     """One training run. Counts are episodes unless a field says otherwise."""
 
     # --- what to train -----------------------------------------------------------------
-    algo: str = "sac"
+    algo: str = field(
+        default="sac",
+        metadata=flag(
+            "sac (SAC on --reward) | fapl (Algorithm 3: demonstrations and curious exploration, then preference rounds) | apl (preference rounds from a random policy)",
+            RUN,
+        ),
+    )
     """"sac": SAC (the paper's Eq. 2-4) on ``reward``; "fapl": Algorithm 3 -- demonstrations
     and ``exploration_episodes`` of curious exploration, then SAC on the reward learnt in
     preference rounds; "apl": the preference rounds from a random policy, without
     demonstrations or exploration (trainer.preference.loop)."""
-    reward: str | None = None
+    reward: str | None = field(
+        default=None,
+        metadata=flag(
+            "handcrafted (Eq. 1) | entropy (k-NN state entropy) with sac; learnt with fapl / apl",
+            RUN,
+            default="handcrafted; fapl / apl: learnt",
+        ),
+    )
     """Training reward: "handcrafted" (the env's Eq. 1: collision -0.25, discomfort
     -0.1 + d/2 below 0.2 m, goal +1) or "entropy" (k-NN state entropy, Eq. 6: Algorithm 1's
     curious exploration) with ``algo="sac"``; "learnt" (the only choice, and the default,
     with "fapl" / "apl"). None: "handcrafted" for "sac"."""
-    preset: str = "fapl"
+    preset: str = field(default="fapl", metadata=flag("scenario preset: fapl | crowdnav", RUN))
     """envsim scenario preset: "fapl" (the paper's arena) or "crowdnav"."""
-    humans: int = 5
+    humans: int = field(default=5, metadata=flag("humans per episode", RUN))
     """Number of humans N in every episode (the paper: 5, 10, 15)."""
-    episodes: int | None = None
+    episodes: int | None = field(
+        default=None,
+        metadata=flag(
+            "training episodes",
+            RUN,
+            default=f"{TRAINING_EPISODES}; entropy: --exploration-episodes; fapl: that + {TRAINING_EPISODES}",
+        ),
+    )
     """Training episodes to run (summed over the vector env's worlds). None: 10,000 with
     the handcrafted reward and APL (the paper's training length), ``exploration_episodes``
     with the entropy reward (of which it may be at most ``exploration_episodes``),
     ``exploration_episodes`` + 10,000 with FAPL (whose episodes count its exploration; it
     must be more than ``exploration_episodes``)."""
-    seed: int = 0
+    seed: int = field(default=0, metadata=flag("seed of everything random", RUN))
     """Seed of everything random in the run: networks, noise, minibatches, environments,
     demonstrations. The same seed and config give the same run bit for bit."""
 
     # --- environments --------------------------------------------------------------------
-    num_envs: int = 8
+    num_envs: int = field(default=8, metadata=flag("worlds stepped together", RUN))
     """Worlds of the vector env stepped together (one batched ORCA call per step)."""
 
     # --- replay and updates --------------------------------------------------------------
-    buffer_capacity: int = 1_000_000
+    buffer_capacity: int = field(default=1_000_000, metadata=flag("EB rows", REPLAY))
     """Capacity of the experience buffer EB in transitions (oldest rows are overwritten
     when full). Also bounds B, which never holds more than EB."""
-    batch_size: int = 256
+    batch_size: int = field(default=256, metadata=flag("minibatch size", REPLAY))
     """Minibatch size of every SAC update (sampled uniformly from EB U B)."""
-    learning_starts: int = 5_000
+    learning_starts: int = field(
+        default=5_000, metadata=flag("transitions before the first update", REPLAY)
+    )
     """Environment transitions collected (with uniformly random actions) before the first
     update; 0 starts updating at once (sensible when demonstrations fill EB)."""
-    random_steps: int | None = None
+    random_steps: int | None = field(
+        default=None,
+        metadata=flag("transitions with random actions", REPLAY, default="--learning-starts"),
+    )
     """Transitions with uniformly random actions at the start; None means
     ``learning_starts`` (CleanRL's convention: random until learning starts)."""
-    updates_per_step: float = 1.0
+    updates_per_step: float = field(
+        default=1.0, metadata=flag("SAC updates per collected transition", REPLAY)
+    )
     """Gradient updates per collected environment transition (the replay ratio): each
     vector step collecting ``num_envs`` transitions runs ``num_envs * updates_per_step``
     updates (fractions carry over to the next step)."""
 
     # --- hybrid experience (Algorithm 1) ---------------------------------------------------
-    demos: int = 0
+    demos: int = field(default=0, metadata=flag("scripted-expert demonstration episodes", HYBRID))
     """Scripted-expert demonstration episodes put into EB before training (the paper:
     500 human demonstrations). 0: none."""
-    demos_from: str | None = None
+    demos_from: str | None = field(
+        default=None,
+        metadata=flag(
+            "recorded demonstrations: segment store dir or JSONL file/dir", HYBRID, metavar="DIR"
+        ),
+    )
     """Load recorded demonstrations instead: a segment-store directory (source "expert")
     or a JSONL file / directory (trainer.demos). With ``demos`` > 0 at most that many."""
-    exploration_episodes: int = 3_000
+    exploration_episodes: int = field(
+        default=3_000, metadata=flag("curious exploration length", HYBRID)
+    )
     """Length of curious exploration (Algorithm 1) in episodes (the paper: 3,000)."""
-    temporary_episodes: int = 1_000
+    temporary_episodes: int = field(
+        default=1_000, metadata=flag("first episodes stored in B", HYBRID)
+    )
     """The first this-many online episodes are stored in the temporary buffer B, the rest
     in EB (the paper: 1,000 of 3,000)."""
-    entropy_k: int = 5
+    entropy_k: int = field(default=5, metadata=flag("k of the k-NN entropy", HYBRID))
     """k of the k-NN state-entropy reward (Eq. 6; PEBBLE's 5)."""
-    entropy_reference: int = 16_384
+    entropy_reference: int = field(
+        default=16_384, metadata=flag("reference states per k-NN search", HYBRID)
+    )
     """Reference states of the k-NN search per update: all of EB U B while it holds at most
     this many, else a uniform sample of this many (bounds the cost of an update)."""
 
     # --- preference learning (Algorithms 2-3; algo "fapl" / "apl") --------------------------
-    labels: int = 1_500
+    labels: int = field(default=1_500, metadata=flag("total queries M over the run", PREFERENCE))
     """Total queries M asked over the run (the paper: 1,500); rounds stop when used."""
-    labels_per_round: int = 50
+    labels_per_round: int = field(default=50, metadata=flag("queries per round", PREFERENCE))
     """Queries asked in each preference round (the last one may ask fewer)."""
-    round_every: int = 5_000
+    round_every: int = field(
+        default=5_000, metadata=flag("transitions between preference rounds", PREFERENCE)
+    )
     """Environment transitions between preference rounds. The first round: FAPL when its
     exploration ends, APL once ``learning_starts`` transitions were collected."""
-    segment_length: int = 35
+    segment_length: int = field(default=35, metadata=flag("steps per segment", PREFERENCE))
     """Steps per segment to label (the paper: 35)."""
-    segment_pool: int = 1_000
+    segment_pool: int = field(
+        default=1_000, metadata=flag("recent segments kept as query candidates", PREFERENCE)
+    )
     """Candidate segments kept: the most recent ones cut from finished online episodes."""
-    selection: str = "disagreement"
+    selection: str = field(
+        default="disagreement",
+        metadata=flag("query selection: disagreement | uniform | entropy", PREFERENCE),
+    )
     """Query selection: "disagreement" (ensemble std of P(A > B); FAPL's), "uniform" or
     "entropy"; the first round is always uniform."""
-    oversample: int = 10
+    oversample: int = field(
+        default=10, metadata=flag("candidate pairs drawn per query kept", PREFERENCE)
+    )
     """Candidate pairs drawn per query kept (the selection's pool factor)."""
-    rater: str = "synthetic"
+    rater: str = field(
+        default="synthetic",
+        metadata=flag(
+            "judgement source: synthetic | service, the labelling service's raters with the operator token in FAPL_TOKEN",
+            PREFERENCE,
+        ),
+    )
     """Judgement source: "synthetic" (an in-process B-Pref rater on the ground-truth social
     score of the rater view, trainer.preference) or "service" (the labelling service's
     raters, through its HTTP API with the operator token in the environment variable
     FAPL_TOKEN: ``service_url``, ``service_run`` and ``service_store`` say where; a
     ``fapl worker`` fills them in for its jobs)."""
-    service_url: str | None = None
+    service_url: str | None = field(
+        default=None, metadata=flag("--rater service: the service's URL", PREFERENCE)
+    )
     """rater "service": the service's base URL (e.g. http://127.0.0.1:8000)."""
-    service_run: int | None = None
+    service_run: int | None = field(
+        default=None,
+        metadata=flag(
+            "--rater service: the run (job id) its pairs and judgements belong to", PREFERENCE
+        ),
+    )
     """rater "service": the run (job id) the segments, queries and judgements belong to."""
-    service_store: str | None = None
+    service_store: str | None = field(
+        default=None,
+        metadata=flag(
+            "--rater service: the segment store directory the service replays from", PREFERENCE
+        ),
+    )
     """rater "service": the segment-store directory the service replays segments from."""
-    raters_per_pair: int = 1
+    raters_per_pair: int = field(
+        default=1,
+        metadata=flag("--rater service: judgements each pair needs, averaged", PREFERENCE),
+    )
     """rater "service": judgements each pair needs (K raters; averaged)."""
-    round_timeout: float = 600.0
+    round_timeout: float = field(
+        default=600.0,
+        metadata=flag(
+            "--rater service: seconds before a round closes with the pairs answered", PREFERENCE
+        ),
+    )
     """rater "service": seconds after which a round closes with the pairs answered so far
     (at least ``round_min_labels``; the rest are withdrawn). Until then training goes on."""
-    round_min_labels: int = 1
+    round_min_labels: int = field(
+        default=1,
+        metadata=flag(
+            "--rater service: answered pairs a timed-out round needs to close", PREFERENCE
+        ),
+    )
     """rater "service": pairs that must have a judgement before a timed-out round closes."""
-    poll_every: float = 2.0
+    poll_every: float = field(
+        default=2.0,
+        metadata=flag("--rater service: seconds between polls for judgements", PREFERENCE),
+    )
     """rater "service": seconds between polls of the service for new judgements."""
-    rater_beta: float = math.inf
+    rater_beta: float = field(
+        default=math.inf, metadata=flag("rater rationality, inf: exact", PREFERENCE)
+    )
     """Synthetic rater's rationality beta (inf: deterministic)."""
-    rater_gamma: float = 1.0
+    rater_gamma: float = field(default=1.0, metadata=flag("rater myopic discount", PREFERENCE))
     """Synthetic rater's myopic discount (1: none)."""
-    rater_mistake: float = 0.0
+    rater_mistake: float = field(default=0.0, metadata=flag("rater mistake rate", PREFERENCE))
     """Synthetic rater's probability of flipping a label."""
-    rater_tie: float = 0.0
+    rater_tie: float = field(default=0.0, metadata=flag("rater tie threshold", PREFERENCE))
     """Synthetic rater's tie threshold: returns closer than this are labelled 0.5."""
-    reward_members: int = 3
+    reward_members: int = field(default=3, metadata=flag("reward ensemble size", PREFERENCE))
     """Reward-ensemble members (the paper / PEBBLE: 3)."""
-    reward_hidden: int = 256
+    reward_hidden: int = field(default=256, metadata=flag("reward model width", PREFERENCE))
     """Hidden width of each of the reward model's 3 hidden layers (the paper: 256)."""
-    reward_epochs: int = 50
+    reward_epochs: int = field(default=50, metadata=flag("most epochs per refit", PREFERENCE))
     """Most epochs of each warm-started refit (early stopping on held-out judgements)."""
-    heldout_segments: int = 20
+    heldout_segments: int = field(
+        default=20,
+        metadata=flag(
+            "held-out segments per scripted behaviour for the Spearman, 0: none", PREFERENCE
+        ),
+    )
     """Held-out segments per scripted behaviour (8 behaviours) the per-round Spearman and
     collision AUC are measured on (0: not measured)."""
 
     # --- evaluation ------------------------------------------------------------------------
-    eval_every: int = 500
+    eval_every: int = field(default=500, metadata=flag("episodes between evaluations", OUTPUT))
     """Evaluate the deterministic policy every this many training episodes (0: never;
     a final evaluation runs at the end whenever this is > 0)."""
-    first_eval_at: int = 100
+    first_eval_at: int = field(
+        default=100, metadata=flag("also evaluate once this many episodes finished, 0: not", OUTPUT)
+    )
     """Also evaluate once this many episodes have finished (0: no early evaluation), so a
     success figure comes within minutes; then every ``eval_every``. Counted in episodes,
     never in wall-clock time, so evaluations (and a resumed run) are reproducible."""
-    eval_episodes: int = 100
+    eval_episodes: int = field(default=100, metadata=flag("test cases per evaluation", OUTPUT))
     """Test cases per evaluation (the paper tests on 500 unseen cases)."""
-    eval_first_case: int = 0
+    eval_first_case: int = field(default=0, metadata=flag("first test case", OUTPUT))
     """First test case index: evaluation runs cases eval_first_case .. + eval_episodes - 1,
     fixed episodes no training reset can produce (envsim.scenarios.fapl_case_rng)."""
 
     # --- output ----------------------------------------------------------------------------
-    out: str = "runs/train"
+    out: str = field(default="runs/train", metadata=flag("run directory", RUN))
     """Run directory: config.json, metrics.csv, tb/, checkpoint/, best_agent.pt, summary.json."""
-    checkpoint_every: int = 1_000
+    checkpoint_every: int = field(
+        default=1_000, metadata=flag("episodes between checkpoints, 0: not by episodes", OUTPUT)
+    )
     """Write a resumable checkpoint every this many episodes (0: not by episodes)."""
-    checkpoint_minutes: float = 5.0
+    checkpoint_minutes: float = field(
+        default=5.0, metadata=flag("minutes between checkpoints, 0: not by time", OUTPUT)
+    )
     """Also write one whenever this many minutes have passed since the last (0: not by
     time). A checkpoint is also written at the end and on Ctrl-C / SIGTERM."""
-    log_every: int = 1_000
+    log_every: int = field(default=1_000, metadata=flag("updates between loss logs", OUTPUT))
     """Log losses/... (the latest update's values) every this many updates."""
-    tensorboard: bool = True
+    tensorboard: bool = field(
+        default=True,
+        metadata=flag("do not write TensorBoard events", OUTPUT, default="written by default"),
+    )
     """Also write TensorBoard event files under out/tb."""
-    progress: bool = True
+    progress: bool = field(
+        default=True,
+        metadata=flag(
+            "no progress output (bar, summary and phase lines)", OUTPUT, default="shown by default"
+        ),
+    )
     """Show progress on stderr: a tqdm bar (episodes/s, rolling success rate) on a terminal;
     otherwise (a log file, a job runner) a summary line every ``progress_every`` seconds.
     Either way a line announces each phase (demonstrations, warm-up, training, each
     evaluation and its result, checkpoints)."""
-    progress_every: float = 30.0
+    progress_every: float = field(
+        default=30.0,
+        metadata=flag(
+            "seconds between summary lines when stderr is not a terminal", OUTPUT, metavar="SECONDS"
+        ),
+    )
     """Seconds between summary lines when stderr is not a terminal (0: at every episode)."""
-    torch_threads: int = 1
+    torch_threads: int = field(default=1, metadata=flag("torch threads", RUN))
     """torch intra-op threads. Fixed, because results are only bit-identical for the same
     thread count; 1 is fastest for these small networks on a shared 2-core CPU."""
 
@@ -244,6 +354,10 @@ class TrainConfig:
                 raise fail(name, f"an integer >= {minimum}")
             return v
 
+        # here, not at the top: envsim.scenarios loads numba, and the command line reads
+        # this module's fields to build fapl train's options
+        from envsim.scenarios import PRESETS
+
         preference = self.algo in ("fapl", "apl")
         if self.reward is None and self.algo in ALGOS:
             object.__setattr__(self, "reward", "learnt" if preference else "handcrafted")
@@ -264,9 +378,9 @@ class TrainConfig:
         integer("humans", 0)
         integer("exploration_episodes", 1)
         if self.episodes is None:
-            default = self.exploration_episodes if self.reward == "entropy" else 10_000
+            default = self.exploration_episodes if self.reward == "entropy" else TRAINING_EPISODES
             if self.algo == "fapl":
-                default = self.exploration_episodes + 10_000
+                default = self.exploration_episodes + TRAINING_EPISODES
             object.__setattr__(self, "episodes", default)
         integer("episodes", 1)
         if self.algo == "fapl" and self.episodes <= self.exploration_episodes:

@@ -203,42 +203,34 @@ def test_preference_config_defaults_and_round_trip():
     assert TrainConfig.from_dict(json.loads(json.dumps(fapl.to_dict()))) == fapl
 
 
-PREFERENCE_FIELDS = (
-    "labels",
-    "labels_per_round",
-    "round_every",
-    "segment_length",
-    "segment_pool",
-    "selection",
-    "oversample",
-    "rater",
-    "rater_beta",
-    "rater_gamma",
-    "rater_mistake",
-    "rater_tie",
-    "reward_members",
-    "reward_hidden",
-    "reward_epochs",
-    "heldout_segments",
-)
-
-
 def test_fapl_train_help_shows_every_preference_option_with_its_default(capsys):
+    import dataclasses
     import re
 
     from fapl.cli import main
+    from trainer.flags import PREFERENCE, flag_of, option
 
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     text = " ".join(capsys.readouterr().out.split())
+    section = text.split(PREFERENCE + ":")[1]
+    preference = [
+        f
+        for f in dataclasses.fields(TrainConfig)
+        if flag_of(f) is not None and flag_of(f).group == PREFERENCE
+    ]
+    assert {"labels", "selection", "rater", "rater_beta", "segment_length"} <= {
+        f.name for f in preference
+    }
     defaults = TrainConfig()
-    for name in PREFERENCE_FIELDS:
-        option = "--" + name.replace("_", "-")
-        found = re.search(rf"{option} [A-Z_]+ [^(]*\(([^)]*)\)", text)
-        assert found, option
-        value = getattr(defaults, name)
+    for f in preference:
+        value = getattr(defaults, f.name)
+        if value is None:  # --service-url etc.: nothing to show
+            continue
+        found = re.search(rf"{option(f)} [A-Z_]+ [^(]*\(([^)]*)\)", section)
+        assert found, option(f)
         shown = found.group(1)
-        assert (shown == value) if isinstance(value, str) else float(shown) == value, option
+        assert (shown == value) if isinstance(value, str) else float(shown) == value, option(f)
 
 
 def test_the_cli_builds_a_fapl_config():

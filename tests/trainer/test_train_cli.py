@@ -99,6 +99,74 @@ def test_tiny_run_and_resume_through_the_cli(tmp_path, capsys):
     assert {"charts/episodic_return", "charts/eval_success_rate", "charts/success_rate"} <= keys
 
 
+def _train_parser():
+    import argparse
+
+    from trainer.cli import register
+
+    sub = argparse.ArgumentParser(prog="fapl").add_subparsers()
+    register(sub)
+    return sub.choices["train"]
+
+
+def test_every_flag_shows_its_dataclass_default_and_parses_it_back(capsys):
+    import dataclasses
+
+    from trainer.cli import _flag_fields, build_config
+    from trainer.flags import default_of, flag_of, option, show
+
+    parser = _train_parser()
+    by_dest = {a.dest: a for a in parser._actions}
+    # every scalar TrainConfig field is an option; the nested configs are not
+    flags = {f.name for f in dataclasses.fields(TrainConfig) if flag_of(f) is not None}
+    assert flags == {f.name for f in dataclasses.fields(TrainConfig)} - {"sac", "expert"}
+    # no option given: exactly the dataclass defaults
+    assert build_config(parser.parse_args([])) == (TrainConfig(), False)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    defaults = TrainConfig()
+    checked = 0
+    for f, default in _flag_fields():
+        fl = flag_of(f)
+        action = by_dest[f.name]
+        assert action.option_strings == [option(f)], f.name
+        assert action.default is None, f.name  # unset: the config's (or the saved run's) value
+        if isinstance(default, bool):
+            assert default is True and option(f) == "--no-" + f.name.replace("_", "-")
+            assert build_config(parser.parse_args([option(f)]))[0] == dataclasses.replace(
+                defaults, **{f.name: False}
+            )
+            continue
+        if fl.default is not None:  # a default the config resolves (--episodes) is described
+            assert default_of(f) is None and f"({fl.default})" in action.help, f.name
+            continue
+        if default is None:  # --service-url etc.: no default
+            assert "(" not in action.help.removeprefix(fl.help), f.name
+            continue
+        shown = f"({show(default)})"
+        assert action.help.endswith(shown), (f.name, action.help)
+        assert f"{option(f)} {action.metavar or f.name.upper()} {action.help}" in text, f.name
+        # the default as shown, given back, is the default
+        cfg, _ = build_config(parser.parse_args([option(f), show(default)]))
+        assert cfg == defaults, (f.name, show(default))
+        checked += 1
+    assert checked > 40
+
+
+def test_a_sac_option_keeps_the_other_sac_defaults_shown():
+    cfg, _ = build_config_of(["--gamma", "0.95", "--lr", "1e-3"])
+    sac = TrainConfig().sac
+    assert (cfg.sac.gamma, cfg.sac.tau, cfg.sac.init_alpha) == (0.95, sac.tau, sac.init_alpha)
+    assert cfg.sac.actor_lr == cfg.sac.critic_lr == cfg.sac.alpha_lr == 1e-3
+
+
+def build_config_of(argv):
+    from trainer.cli import build_config
+
+    return build_config(_train_parser().parse_args(argv))
+
+
 def test_help_names_what_may_change_on_resume(capsys):
     from trainer.cli import _option
     from trainer.config import RESUMABLE_FIELDS
