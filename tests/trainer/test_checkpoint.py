@@ -10,46 +10,27 @@ import signal
 import numpy as np
 import pytest
 import torch
+from tiny import tiny_config
 
 from trainer.checkpoint import Checkpoint, has_checkpoint, load_checkpoint, save_checkpoint
 from trainer.config import TrainConfig
 from trainer.logging import WALL_CLOCK_KEYS, MetricLogger, read_metrics
-from trainer.sac import SACConfig
 from trainer.train import TrainingInterrupted, _eval_due, train
-
-TINY_SAC = SACConfig(
-    hidden_sizes=(32, 32),
-    encoder_human_hidden=16,
-    encoder_embed_dim=8,
-    encoder_attention_hidden=8,
-    encoder_robot_dim=8,
-)
 
 
 def tiny(tmp_path, name, **kw) -> TrainConfig:
     base = dict(
         episodes=6,
-        num_envs=3,
-        humans=3,
         demos=2,
-        learning_starts=64,
         random_steps=40,
-        batch_size=32,
         buffer_capacity=4000,
-        updates_per_step=0.25,
         eval_every=3,
         first_eval_at=2,
         eval_episodes=3,
-        checkpoint_every=0,
         checkpoint_minutes=0,
         log_every=10,
-        progress=False,
-        tensorboard=False,
-        sac=TINY_SAC,
-        out=str(tmp_path / name),
     )
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_config(tmp_path / name, **{**base, **kw})
 
 
 def reproducible_rows(run_dir):

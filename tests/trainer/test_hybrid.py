@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tiny import tiny_config
 
 from envsim.scenarios import make_config
 from trainer.buffers import ReplayBuffer, Source, handcrafted_reward
@@ -23,38 +24,12 @@ from trainer.hybrid import (
 )
 from trainer.logging import read_metrics
 from trainer.obs import ObsSpec
-from trainer.sac import SACConfig
 from trainer.train import train
-
-TINY_SAC = SACConfig(
-    hidden_sizes=(32, 32),
-    encoder_human_hidden=16,
-    encoder_embed_dim=8,
-    encoder_attention_hidden=8,
-    encoder_robot_dim=8,
-)
 
 
 def tiny(tmp_path, **kw) -> TrainConfig:
-    base = dict(
-        episodes=6,
-        num_envs=3,
-        humans=3,
-        demos=2,
-        learning_starts=64,
-        batch_size=32,
-        buffer_capacity=5000,
-        updates_per_step=0.25,
-        eval_every=0,
-        checkpoint_every=0,
-        log_every=5,
-        progress=False,
-        tensorboard=False,
-        sac=TINY_SAC,
-        out=str(tmp_path / "run"),
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    base = dict(episodes=6, demos=2, buffer_capacity=5000, eval_every=0, log_every=5)
+    return tiny_config(tmp_path / "run", **{**base, **kw})
 
 
 def test_schedule_first_temporary_episodes_go_to_b():

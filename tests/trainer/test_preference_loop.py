@@ -8,22 +8,14 @@ import numpy as np
 import pytest
 import torch
 from test_checkpoint import assert_same_state, reproducible_rows, same_buffers
+from tiny import tiny_config
 
 from trainer.buffers import Source
 from trainer.checkpoint import load_checkpoint
 from trainer.config import TrainConfig
 from trainer.logging import read_metrics
 from trainer.preference.loop import PreferenceReward
-from trainer.sac import SACConfig
 from trainer.train import train
-
-TINY_SAC = SACConfig(
-    hidden_sizes=(32, 32),
-    encoder_human_hidden=16,
-    encoder_embed_dim=8,
-    encoder_attention_hidden=8,
-    encoder_robot_dim=8,
-)
 
 
 @pytest.fixture(autouse=True)
@@ -37,20 +29,11 @@ def tiny(tmp_path, name, algo, **kw) -> TrainConfig:
     base = dict(
         algo=algo,
         episodes=14,
-        num_envs=3,
-        humans=3,
-        learning_starts=64,
         random_steps=40,
-        batch_size=32,
         buffer_capacity=4000,
-        updates_per_step=0.25,
         eval_every=0,
-        checkpoint_every=0,
         checkpoint_minutes=0,
         log_every=10,
-        progress=False,
-        tensorboard=False,
-        sac=TINY_SAC,
         labels=30,
         labels_per_round=10,
         round_every=150,
@@ -59,12 +42,10 @@ def tiny(tmp_path, name, algo, **kw) -> TrainConfig:
         reward_hidden=32,
         reward_epochs=10,
         heldout_segments=3,
-        out=str(tmp_path / name),
     )
     if algo == "fapl":
         base.update(exploration_episodes=6, temporary_episodes=2, demos=2)
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_config(tmp_path / name, **{**base, **kw})
 
 
 def _rounds(run_dir) -> dict[str, list[float]]:
