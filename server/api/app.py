@@ -16,8 +16,9 @@ from typing import Any
 from fastapi import FastAPI
 from sqlalchemy import text
 from starlette.concurrency import run_in_threadpool
+from starlette.types import Receive, Scope, Send
 
-from server.api import admin, admin_data, demonstrations, home, metrics, operator, rater, runs
+from server.api import admin, admin_data, demonstrations, home, hot, metrics, operator, rater, runs
 from server.api.deps import API_PREFIX, AppContext, StrictRoute
 from server.api.errors import ERROR_RESPONSES, install_error_handlers
 from server.api.middleware import BodySizeLimit
@@ -41,6 +42,18 @@ ROUTERS = (
     admin.router,
     admin_data.router,
 )
+
+
+class App(FastAPI):
+    """The FastAPI app, with the raters' two looping requests offered to the fast lane
+    (:mod:`server.api.hot`) first; whatever it does not answer FastAPI serves as usual."""
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "POST" and scope["path"] in hot.PATHS:
+            receive = await hot.answer(self, scope, receive, send)
+            if receive is None:
+                return
+        await super().__call__(scope, receive, send)
 
 
 async def _probe_ui(url: str) -> dict[str, Any]:
@@ -94,7 +107,7 @@ def create_app(
         if owns_db:
             db.dispose()
 
-    app = FastAPI(
+    app = App(
         title="fapl labelling service",
         version="1",
         summary="Pairwise preference labelling for socially aware robot navigation.",

@@ -139,6 +139,18 @@ async def get_context(request: Request) -> AppContext:
 Ctx = Annotated[AppContext, Depends(get_context)]
 
 
+def bearer_digest(authorization: str | None) -> str:
+    """The token digest of an ``Authorization: Bearer <token>`` header value; Unauthenticated
+    (401) if there is none or it is malformed."""
+    scheme, _, token = (authorization or "").partition(" ")
+    token = token.strip()
+    if not token or scheme.lower() != "bearer":
+        raise Unauthenticated(
+            "missing or malformed Authorization header: expected 'Bearer <token>'"
+        )
+    return hash_token(token)
+
+
 class RoleBearer(HTTPBearer):
     """The bearer-token security scheme of the OpenAPI schema, which also authenticates the
     caller and checks that their role is ``minimum`` or above; the route gets the
@@ -161,14 +173,8 @@ class RoleBearer(HTTPBearer):
         self.__name__ = f"require_{minimum}"  # as a function dependency would be named
 
     async def __call__(self, request: Request) -> Principal:  # type: ignore[override]
-        scheme, _, token = (request.headers.get("authorization") or "").partition(" ")
-        token = token.strip()
-        if not token or scheme.lower() != "bearer":
-            raise Unauthenticated(
-                "missing or malformed Authorization header: expected 'Bearer <token>'"
-            )
+        digest = bearer_digest(request.headers.get("authorization"))
         ctx: AppContext = request.app.state.fapl
-        digest = hash_token(token)
         principal = ctx.principals.get(digest)
         if principal is None:
             principal = await run_in_threadpool(ctx.look_up_principal, digest)

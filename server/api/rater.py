@@ -11,9 +11,18 @@ from pydantic import BaseModel, Field
 
 from server import assignment
 from server.api import convert, respond, schemas
-from server.api.deps import Ctx, PathId, RaterUser, StrictRoute, limit_param, links
+from server.api.deps import (
+    AppContext,
+    Ctx,
+    PathId,
+    RaterUser,
+    StrictRoute,
+    limit_param,
+    links,
+)
 from server.api.errors import ERROR_RESPONSES
 from server.api.replay import View, stream_segment, view_for
+from server.auth import Principal
 
 router = APIRouter(tags=["rater"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
@@ -50,6 +59,12 @@ async def next_pair(user: RaterUser, ctx: Ctx) -> Response:
 
     The segments are in DB order (A, B); show them in ``display_order``.
     """
+    return await lease_next_pair(ctx, user)
+
+
+async def lease_next_pair(ctx: AppContext, user: Principal) -> Response:
+    """What POST /pairs/next does once the caller is known (also the fast lane's,
+    :mod:`server.api.hot`)."""
     s, now = ctx.settings, ctx.clock()
 
     def job(conn) -> Response:
@@ -90,6 +105,12 @@ async def release(query_id: QueryId, user: RaterUser, ctx: Ctx) -> Response:
 async def submit(body: schemas.JudgementIn, user: RaterUser, ctx: Ctx) -> Response:
     """Store your judgement of a leased pair. Submitting the same answer again is safe: it
     returns the stored judgement (status 200) instead of storing a second one."""
+    return await store_judgement(ctx, user, body)
+
+
+async def store_judgement(ctx: AppContext, user: Principal, body: schemas.JudgementIn) -> Response:
+    """What POST /judgements does with a valid body once the caller is known (also the fast
+    lane's, :mod:`server.api.hot`)."""
     now = ctx.clock()
 
     def job(conn) -> Response:
