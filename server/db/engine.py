@@ -329,7 +329,18 @@ class Database:
             _settle(done)
 
     def _run_batch(self, batch: list[WriteJob]) -> None:
-        """Run jobs in one transaction, each in a savepoint; one commit for all of them."""
+        """Run jobs in one transaction, each in a savepoint; one commit for all of them.
+
+        On PostgreSQL a batch of ``orm=False`` jobs is first run without savepoints
+        (:meth:`_run_batch_together`): each SAVEPOINT is a round trip, as costly as a
+        statement of the job. Only if a job of it fails is the batch rolled back and run
+        again here, each job in its savepoint, so a failure still undoes only its own job.
+        """
+        if self.is_postgresql and all(not job.orm for job in batch):
+            if self._run_batch_together(batch):
+                return
+            for job in batch:
+                job.value = job.error = None
         try:
             with (
                 self._write_lock or nullcontext(),
@@ -351,6 +362,31 @@ class Database:
                 if job.error is None:
                     job.error, job.value = exc, None
 
+    def _run_batch_together(self, batch: list[WriteJob]) -> bool:
+        """Run ``orm=False`` jobs one after another in one transaction, with no savepoints,
+        and commit. False if a job raised: the transaction was rolled back, nothing of the
+        batch was kept, and it must be run again with each job in its savepoint (jobs are
+        run again anyway when they lose a deadlock, so they must not mind). A batch of one
+        job needs no second run: its error is its outcome."""
+        try:
+            with self._write_sessions() as session, session.begin():
+                raw = session.connection().connection.driver_connection  # BEGIN now
+                raw.execute(BATCH_LOCK_SQL)
+                light = WriteConnection(self.engine.dialect, raw)
+                for job in batch:
+                    try:
+                        job.value = job.fn(light)
+                    except Exception as exc:
+                        job.error = exc
+                        raise _RolledBack from None
+        except _RolledBack:
+            return len(batch) == 1
+        except BaseException as exc:  # the commit failed: no job in the batch is durable
+            for job in batch:
+                if job.error is None:
+                    job.error, job.value = exc, None
+        return True
+
     def dispose(self) -> None:
         """Stop the writer (after the jobs queued so far) and close every pooled connection."""
         with self._writer_start:
@@ -366,6 +402,10 @@ class Database:
 
     def __repr__(self) -> str:
         return f"Database({self.url.render_as_string(hide_password=True)!r})"
+
+
+class _RolledBack(Exception):
+    """A job of a batch run without savepoints failed: roll the whole batch back."""
 
 
 class WriteConnection:
