@@ -39,6 +39,8 @@ the time split, ``total_cpu_ms_per_judgement`` what one judgement costs the mach
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
 import http.client
 import json
 import math
@@ -318,32 +320,137 @@ def rater_loop(
     out: ClientStats,
     client_kind: str = "stdlib",
 ) -> None:
-    """One rater: next pair -> submit, until the deadline, the cap or no pair is left."""
+    """One rater in its own thread: next pair -> submit, until the deadline, the cap or no
+    pair is left."""
     try:
         with make_client(client_kind, base_url, token) as client:
             client.get("/api/v1/me").raise_for_status()  # open the keep-alive connection first
             start.wait()
-            _label_until_done(client, rater, rater_id, t0, stop_at, max_judgements, out)
+            loop = _labelling(rater, rater_id, t0, stop_at, max_judgements, out)
+            with contextlib.suppress(StopIteration):
+                request = next(loop)
+                while True:
+                    request = loop.send(client.post(*request))
     except (*CLIENT_ERRORS, threading.BrokenBarrierError) as exc:
         # Reported in the result (errors), never swallowed: a dead server shows up there.
         out.errors[f"{type(exc).__name__}: {exc}"[:200]] += 1
         start.abort()  # a rater that cannot start would leave the others waiting forever
 
 
-def _label_until_done(
-    client: httpx.Client | StdlibClient,
+class AsyncClient:
+    """One keep-alive HTTP/1.1 connection on an asyncio event loop, for ``--client
+    asyncio`` (the default): every rater's connection on one loop in one thread.
+
+    Plain HTTP/1.1 over TCP (TCP_NODELAY, as asyncio sets on every TCP connection): the
+    request is written whole, the answer read to the end of its headers and then its
+    ``Content-Length`` bytes (the service's JSON answers all carry one). No thread per
+    rater, so no 50 threads taking turns on the interpreter lock: the client costs the
+    machine the least CPU per request, and a rater waiting for the loop to run it is part
+    of the latency it measures.
+    """
+
+    def __init__(self, base_url: str, token: str) -> None:
+        url = urlsplit(base_url)
+        self._host, self._port = url.hostname, url.port
+        self._head = (
+            f"Host: {url.netloc}\r\nAuthorization: Bearer {token}\r\n"
+            "Content-Type: application/json\r\n"
+        ).encode()
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+
+    async def open(self) -> None:
+        self._reader, self._writer = await asyncio.open_connection(self._host, self._port)
+
+    async def request(self, method: str, path: str, body: bytes = b"") -> _Reply:
+        assert self._reader is not None and self._writer is not None
+        self._writer.write(
+            b"%s %s HTTP/1.1\r\n%sContent-Length: %d\r\n\r\n%s"
+            % (method.encode(), path.encode(), self._head, len(body), body)
+        )
+        head = await self._reader.readuntil(b"\r\n\r\n")
+        status = int(head[9:12])
+        lower = head.lower()
+        at = lower.find(b"\r\ncontent-length:")
+        if at < 0:
+            raise http.client.HTTPException(f"an answer without Content-Length: {head[:200]!r}")
+        length = int(lower[at + 17 : lower.index(b"\r\n", at + 2)])
+        return _Reply(status, await self._reader.readexactly(length))
+
+    async def post(self, path: str, json: dict | None = None) -> _Reply:  # noqa: A002
+        return await self.request("POST", path, b"" if json is None else _dumps(json))
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+
+
+def async_raters(
+    base_urls: list[str],
+    raters: list[tuple[int, str]],
+    synthetic: list[SyntheticRater],
+    start: threading.Barrier,
+    t0: list[float],
+    stop_at: list[float],
+    max_judgements: int,
+    stats: list[ClientStats],
+) -> None:
+    """Every rater as a coroutine on one event loop (uvloop if installed), in this thread:
+    connect all (the rater ``i`` to ``base_urls[i % n]``), wait for the start, label."""
+    try:
+        import uvloop
+
+        loop = uvloop.new_event_loop()
+    except ImportError:
+        loop = asyncio.new_event_loop()
+
+    async def one(i: int, client: AsyncClient) -> None:
+        out = stats[i]
+        try:
+            labelling = _labelling(synthetic[i], raters[i][0], t0, stop_at, max_judgements, out)
+            with contextlib.suppress(StopIteration):
+                request = next(labelling)
+                while True:
+                    request = labelling.send(await client.post(*request))
+        except (*CLIENT_ERRORS, asyncio.IncompleteReadError) as exc:
+            out.errors[f"{type(exc).__name__}: {exc}"[:200]] += 1
+
+    async def run() -> None:
+        clients = [AsyncClient(base_urls[i % len(base_urls)], t) for i, (_, t) in enumerate(raters)]
+        try:
+            for client in clients:  # open the keep-alive connections first
+                await client.open()
+                (await client.request("GET", "/api/v1/me")).raise_for_status()
+            await loop.run_in_executor(None, start.wait)
+            await asyncio.gather(*(one(i, c) for i, c in enumerate(clients)))
+        finally:
+            for client in clients:
+                client.close()
+
+    try:
+        loop.run_until_complete(run())
+    except (*CLIENT_ERRORS, asyncio.IncompleteReadError, threading.BrokenBarrierError) as exc:
+        stats[0].errors[f"{type(exc).__name__}: {exc}"[:200]] += 1
+        start.abort()
+    finally:
+        loop.close()
+
+
+def _labelling(
     rater: SyntheticRater,
     rater_id: int,
     t0: list[float],
     stop_at: list[float],
     max_judgements: int,
     out: ClientStats,
-) -> None:
-    """The labelling loop; latencies in ms, acknowledgement times in s since ``t0``."""
+):
+    """The labelling loop, as a generator: it yields each request (path, JSON body) and is
+    sent the answer, so that thread and event-loop clients run the same loop. Latencies in
+    ms (yield to answer), acknowledgement times in s since ``t0``."""
     clock = time.perf_counter
     while clock() < stop_at[0] and len(out.acks) < max_judgements:
         a = clock()
-        r = client.post("/api/v1/pairs/next")
+        r = yield ("/api/v1/pairs/next", None)
         b = clock()
         out.next_ms.append((b - a) * 1e3)
         if r.status_code != 200:
@@ -361,7 +468,7 @@ def _label_until_done(
             "time_to_decide_ms": int(rater.rng.integers(500, 8000)),
         }
         a = clock()
-        r = client.post("/api/v1/judgements", json=body)
+        r = yield ("/api/v1/judgements", body)
         b = clock()
         out.submit_ms.append((b - a) * 1e3)
         if r.status_code == 201:
@@ -451,28 +558,43 @@ def bench_backend(name: str, db_url: str, store: Path, segments, args, work: Pat
         )
 
         stats = [ClientStats() for _ in raters]
-        barrier = threading.Barrier(len(raters) + 1)
         t0, stop_at = [0.0], [math.inf]
         cap = args.max_judgements // len(raters) if args.max_judgements else 1 << 60
-        threads = [
-            threading.Thread(
-                target=rater_loop,
-                args=(
-                    fleet[i % len(fleet)].base_url,  # each rater keeps to one server
-                    token,
-                    rid,
-                    SyntheticRater(np.random.default_rng([args.seed, i]), scores),
-                    barrier,
-                    t0,
-                    stop_at,
-                    cap,
-                    stats[i],
-                    args.client,
-                ),
-                daemon=True,
-            )
-            for i, (rid, token) in enumerate(raters)
+        synthetic = [
+            SyntheticRater(np.random.default_rng([args.seed, i]), scores)
+            for i in range(len(raters))
         ]
+        urls = [f.base_url for f in fleet]  # rater i keeps to server i % N
+        if args.client == "asyncio":
+            barrier = threading.Barrier(2)
+            threads = [
+                threading.Thread(
+                    target=async_raters,
+                    args=(urls, raters, synthetic, barrier, t0, stop_at, cap, stats),
+                    daemon=True,
+                )
+            ]
+        else:
+            barrier = threading.Barrier(len(raters) + 1)
+            threads = [
+                threading.Thread(
+                    target=rater_loop,
+                    args=(
+                        urls[i % len(urls)],
+                        token,
+                        rid,
+                        synthetic[i],
+                        barrier,
+                        t0,
+                        stop_at,
+                        cap,
+                        stats[i],
+                        args.client,
+                    ),
+                    daemon=True,
+                )
+                for i, (rid, token) in enumerate(raters)
+            ]
         for t in threads:
             t.start()
         pg_cpu0 = postgres_cpu(db_url) if name == "postgresql" else None
@@ -620,10 +742,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--client",
-        choices=("stdlib", "httpx"),
-        default="stdlib",
-        help="HTTP client of the synthetic raters: the standard library's http.client "
-        "(default: the least client CPU on the server's cores) or httpx",
+        choices=("asyncio", "stdlib", "httpx"),
+        default="asyncio",
+        help="HTTP client of the synthetic raters: asyncio (default: every rater's keep-alive "
+        "connection on one event loop, the least client CPU on the server's cores), the "
+        "standard library's http.client or httpx (a thread per rater)",
     )
     p.add_argument("--keep", action="store_true", help="keep the scratch directory")
     args = p.parse_args(argv)
