@@ -357,6 +357,7 @@ class Database:
                         _run_job(session, light, savepoint, job)
                 finally:
                     savepoint.close_cursor()
+                    light.close()
         except BaseException as exc:  # the commit failed: no job in the batch is durable
             for job in batch:
                 if job.error is None:
@@ -373,12 +374,15 @@ class Database:
                 raw = session.connection().connection.driver_connection  # BEGIN now
                 raw.execute(BATCH_LOCK_SQL)
                 light = WriteConnection(self.engine.dialect, raw)
-                for job in batch:
-                    try:
-                        job.value = job.fn(light)
-                    except Exception as exc:
-                        job.error = exc
-                        raise _RolledBack from None
+                try:
+                    for job in batch:
+                        try:
+                            job.value = job.fn(light)
+                        except Exception as exc:
+                            job.error = exc
+                            raise _RolledBack from None
+                finally:
+                    light.close()
         except _RolledBack:
             return len(batch) == 1
         except BaseException as exc:  # the commit failed: no job in the batch is durable
@@ -413,11 +417,26 @@ class WriteConnection:
     the writer's open transaction. Run :class:`Prepared` statements on it, nothing else:
     the transaction and its savepoints belong to the writer."""
 
-    __slots__ = ("dialect", "driver_connection")
+    __slots__ = ("dialect", "driver_connection", "_cursor")
 
     def __init__(self, dialect: Dialect, driver_connection: Any) -> None:
         self.dialect = dialect
         self.driver_connection = driver_connection
+        self._cursor: Any = None
+
+    def cursor(self) -> Any:
+        """One DB-API cursor for every statement of the batch (a new psycopg cursor per
+        statement cost more than running some of them)."""
+        if self._cursor is None:
+            self._cursor = self.driver_connection.cursor()
+        return self._cursor
+
+    def close(self) -> None:
+        """Close the cursor (the writer calls this when the batch is done)."""
+        cursor, self._cursor = self._cursor, None
+        if cursor is not None:
+            with contextlib.suppress(Exception):
+                cursor.close()
 
 
 class _JobSavepoint:
@@ -565,6 +584,7 @@ class _LoopWriter:
                     _run_light_job(light, savepoint, job)
             finally:
                 savepoint.close_cursor()
+                light.close()
             # From here the commit thread owns the transaction and the lock.
             released = True
             await self._off_loop(_commit_and_release, raw, lock)
@@ -842,10 +862,11 @@ class Prepared:
     def rows(self, conn: Executor, params: Mapping[str, Any] | None = None) -> list:
         """Execute and return every row (named tuples; [] for a statement without rows)."""
         if isinstance(conn, WriteConnection):
-            dialect, raw = conn.dialect, conn.driver_connection
+            dialect, cursor, own = conn.dialect, conn.cursor(), False
         else:
             connection = conn.connection() if isinstance(conn, Session) else conn
-            dialect, raw = connection.dialect, connection.connection.driver_connection
+            dialect, own = connection.dialect, True
+            cursor = connection.connection.driver_connection.cursor()
         c = self._for(dialect)
         values = dict(c.defaults)
         if params:
@@ -857,20 +878,27 @@ class Prepared:
         if missing:
             raise KeyError(f"missing bind parameter(s) {sorted(missing)} for: {c.sql}")
         bound = values if c.order is None else tuple(values[n] for n in c.order)
-        cursor = raw.cursor()
         try:
             cursor.execute(c.sql, bound)
-            description = cursor.description
-            fetched = cursor.fetchall() if description is not None else []
+            # psycopg builds cursor.description anew on every access; its result says
+            # whether there are columns without that.
+            result = getattr(cursor, "pgresult", None)
+            if result is not None:
+                fetched = cursor.fetchall() if result.nfields else []
+            else:
+                fetched = cursor.fetchall() if cursor.description is not None else []
+            if fetched and c.columns is None:  # the first rows: their types, once
+                c.result_processors(cursor.description)
         except dialect.loaded_dbapi.Error as exc:
             raise DBAPIError.instance(
                 c.sql, bound, exc, dialect.loaded_dbapi.Error, dialect=dialect
             ) from exc
         finally:
-            cursor.close()
+            if own:
+                cursor.close()
         if not fetched:
             return []
-        procs = c.result_processors(description)
+        procs = c.columns
         make = tuple if c.row is tuple else c.row._make
         if not any(procs):
             return [make(r) for r in fetched]
