@@ -67,7 +67,7 @@ from sqlalchemy.engine import Connection
 from sqlalchemy.orm import Session, aliased
 from sqlalchemy.sql.elements import ColumnElement
 
-from server.db.engine import BATCH_LOCK_KEY, Prepared, WriteConnection
+from server.db.engine import BATCH_LOCK_KEY, Prepared, WriteConnection, rows_together
 from server.db.models import Assignment, Judgement, Query, Rater, Segment, UTCDateTime
 from server.errors import Conflict, InvalidInput, NotFound
 from server.judgements import JudgementRecord
@@ -659,9 +659,18 @@ def submit(
         raise InvalidInput(f"time_to_decide_ms {time_to_decide_ms!r}: expected >= 0")
     conn = _connection(session)
     dialect = conn.dialect.name
-    _lock_rater(conn, dialect, rater_id)
     params = {"p_query": query_id, "p_rater": rater_id, "p_now": now}
-    st = _SUBMIT_STATE.first(conn, params)
+    if dialect == "postgresql":
+        # The rater's row lock, then (a new statement: it sees what was committed while
+        # the lock was awaited) the state: in one round trip.
+        locked, state = rows_together(
+            conn, (_LOCK_RATER, {"p_rater": rater_id}), (_SUBMIT_STATE, params)
+        )
+        if not locked:
+            raise NotFound(f"no rater with id {rater_id}")
+        st = state[0] if state else None
+    else:
+        st = _SUBMIT_STATE.first(conn, params)
     if st is None:
         raise NotFound(f"query {query_id} does not exist")
 

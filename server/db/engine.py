@@ -417,24 +417,26 @@ class WriteConnection:
     the writer's open transaction. Run :class:`Prepared` statements on it, nothing else:
     the transaction and its savepoints belong to the writer."""
 
-    __slots__ = ("dialect", "driver_connection", "_cursor")
+    __slots__ = ("dialect", "driver_connection", "_cursors")
 
     def __init__(self, dialect: Dialect, driver_connection: Any) -> None:
         self.dialect = dialect
         self.driver_connection = driver_connection
-        self._cursor: Any = None
+        self._cursors: list[Any] = []
 
-    def cursor(self) -> Any:
-        """One DB-API cursor for every statement of the batch (a new psycopg cursor per
-        statement cost more than running some of them)."""
-        if self._cursor is None:
-            self._cursor = self.driver_connection.cursor()
-        return self._cursor
+    def cursor(self, i: int = 0) -> Any:
+        """The batch's ``i``-th DB-API cursor, reused by every statement of the batch (a new
+        psycopg cursor per statement cost more than running some of them); statements sent
+        together (:func:`rows_together`) need one each."""
+        cursors = self._cursors
+        while len(cursors) <= i:
+            cursors.append(self.driver_connection.cursor())
+        return cursors[i]
 
     def close(self) -> None:
-        """Close the cursor (the writer calls this when the batch is done)."""
-        cursor, self._cursor = self._cursor, None
-        if cursor is not None:
+        """Close the cursors (the writer calls this when the batch is done)."""
+        cursors, self._cursors = self._cursors, []
+        for cursor in cursors:
             with contextlib.suppress(Exception):
                 cursor.close()
 
@@ -813,6 +815,41 @@ class _Compiled:
         self.columns: tuple | None = None  # result processors, from the first description
         self.row = collections.namedtuple("Row", [k for k, _ in cols], rename=True)
 
+    def bind(self, params: Mapping[str, Any] | None) -> Any:
+        """The DB-API parameters of one execution with ``params``."""
+        values = dict(self.defaults)
+        if params:
+            procs = self.processors
+            for name, value in params.items():
+                proc = procs.get(name)
+                values[name] = value if proc is None or value is None else proc(value)
+        missing = self.required.difference(values)
+        if missing:
+            raise KeyError(f"missing bind parameter(s) {sorted(missing)} for: {self.sql}")
+        return values if self.order is None else tuple(values[n] for n in self.order)
+
+    def fetch(self, cursor: Any) -> list:
+        """The rows of the statement just executed on ``cursor``, converted."""
+        # psycopg builds cursor.description anew on every access; its result says whether
+        # there are columns without that.
+        result = getattr(cursor, "pgresult", None)
+        if result is not None:
+            fetched = cursor.fetchall() if result.nfields else []
+        else:
+            fetched = cursor.fetchall() if cursor.description is not None else []
+        if not fetched:
+            return []
+        procs = self.columns
+        if procs is None:  # the first rows: their types, once
+            procs = self.result_processors(cursor.description)
+        make = tuple if self.row is tuple else self.row._make
+        if not any(procs):
+            return [make(r) for r in fetched]
+        return [
+            make([v if p is None or v is None else p(v) for p, v in zip(procs, r, strict=True)])
+            for r in fetched
+        ]
+
     def result_processors(self, description: Any) -> tuple:
         """Per-column converters; some need the DB-API type code (PostgreSQL numerics)."""
         if self.columns is None:
@@ -868,27 +905,10 @@ class Prepared:
             dialect, own = connection.dialect, True
             cursor = connection.connection.driver_connection.cursor()
         c = self._for(dialect)
-        values = dict(c.defaults)
-        if params:
-            procs = c.processors
-            for name, value in params.items():
-                proc = procs.get(name)
-                values[name] = value if proc is None or value is None else proc(value)
-        missing = c.required.difference(values)
-        if missing:
-            raise KeyError(f"missing bind parameter(s) {sorted(missing)} for: {c.sql}")
-        bound = values if c.order is None else tuple(values[n] for n in c.order)
+        bound = c.bind(params)
         try:
             cursor.execute(c.sql, bound)
-            # psycopg builds cursor.description anew on every access; its result says
-            # whether there are columns without that.
-            result = getattr(cursor, "pgresult", None)
-            if result is not None:
-                fetched = cursor.fetchall() if result.nfields else []
-            else:
-                fetched = cursor.fetchall() if cursor.description is not None else []
-            if fetched and c.columns is None:  # the first rows: their types, once
-                c.result_processors(cursor.description)
+            return c.fetch(cursor)
         except dialect.loaded_dbapi.Error as exc:
             raise DBAPIError.instance(
                 c.sql, bound, exc, dialect.loaded_dbapi.Error, dialect=dialect
@@ -896,16 +916,6 @@ class Prepared:
         finally:
             if own:
                 cursor.close()
-        if not fetched:
-            return []
-        procs = c.columns
-        make = tuple if c.row is tuple else c.row._make
-        if not any(procs):
-            return [make(r) for r in fetched]
-        return [
-            make([v if p is None or v is None else p(v) for p, v in zip(procs, r, strict=True)])
-            for r in fetched
-        ]
 
     def first(self, conn: Executor, params: Mapping[str, Any] | None = None):
         """The first row, or None."""
@@ -920,6 +930,35 @@ class Prepared:
     def sql(self, dialect: Dialect) -> str:
         """The SQL text run on ``dialect`` (for logs and tests)."""
         return self._for(dialect).sql
+
+
+def rows_together(conn: Executor, *steps: tuple[Prepared, Mapping[str, Any]]) -> list:
+    """Run ``(statement, params)`` steps one after another and return each one's rows.
+
+    On PostgreSQL they go to the server in one round trip (psycopg's pipeline mode), and
+    each is still a statement of its own: it starts after the one before it has finished
+    (and, in READ COMMITTED, with a snapshot taken then). For steps whose parameters do not
+    depend on an earlier step's rows. Elsewhere (SQLite, a Session's or Connection's
+    transaction) the steps run one by one.
+    """
+    if not isinstance(conn, WriteConnection) or conn.dialect.name != "postgresql":
+        return [statement.rows(conn, params) for statement, params in steps]
+    dialect = conn.dialect
+    raw = conn.driver_connection
+    runs = []
+    for i, (statement, params) in enumerate(steps):
+        c = statement._for(dialect)
+        runs.append((c, c.bind(params), conn.cursor(i)))
+    try:
+        with raw.pipeline():
+            for c, bound, cursor in runs:
+                cursor.execute(c.sql, bound)
+        return [c.fetch(cursor) for c, _, cursor in runs]
+    except dialect.loaded_dbapi.Error as exc:
+        sql = "; ".join(c.sql for c, _, _ in runs)
+        raise DBAPIError.instance(
+            sql, [b for _, b, _ in runs], exc, dialect.loaded_dbapi.Error, dialect=dialect
+        ) from exc
 
 
 def _configure_sqlite(engine: Engine, synchronous: str) -> None:
