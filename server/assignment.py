@@ -248,14 +248,15 @@ _LIVE_LEASE = Prepared(
 
 _N_ASSIGNED = Prepared(select(func.count(Assignment.id)).where(Assignment.rater_id == _RATER))
 
-# The best eligible query of one kind, skipping rows another transaction has locked.
-_CLAIM_BASE = (
+# The best eligible query (of one kind, below), skipping rows another transaction has locked.
+_CLAIM_ANY = (
     _with_segments(select(*_PAIR_COLUMNS, Query.required_judgements).select_from(Query))
-    .where(*_eligible(), Query.is_gold == bindparam("p_gold", type_=Boolean()))
+    .where(*_eligible())
     .order_by(Query.priority.desc(), Query.id.asc())
     .limit(1)
     .with_for_update(skip_locked=True, of=Query)
 )
+_CLAIM_BASE = _CLAIM_ANY.where(Query.is_gold == bindparam("p_gold", type_=Boolean()))
 _HeldQuery = aliased(Query, name="held_query")  # not the candidate Query of the claim
 _HOLDS_A_LEASE = (
     select(Assignment.id)
@@ -268,20 +269,32 @@ _HOLDS_A_LEASE = (
     )
     .exists()
 )
+# PostgreSQL: candidates found full on a re-count are stepped over (:p_tried). And nothing
+# is claimed for a rater who holds a lease: the rater-state statement read their lease with
+# the snapshot it took *before* its wait for their row lock, so a lease another process
+# committed meanwhile is seen only here (a new statement).
+_PG_CLAIM_RULES = (
+    Query.id != all_(bindparam("p_tried", type_=postgresql.ARRAY(Integer()))),
+    ~_HOLDS_A_LEASE,
+)
 _CLAIM = {
     # SQLite: the one writer holds the database from the SELECT on; the first row stands.
     "sqlite": Prepared(_CLAIM_BASE),
-    # PostgreSQL: candidates found full on a re-count are stepped over (:p_tried). And
-    # nothing is claimed for a rater who holds a lease: the rater-state statement read
-    # their lease with the snapshot it took *before* its wait for their row lock, so a
-    # lease another process committed meanwhile is seen only here (a new statement).
-    "postgresql": Prepared(
-        _CLAIM_BASE.where(
-            Query.id != all_(bindparam("p_tried", type_=postgresql.ARRAY(Integer()))),
-            ~_HOLDS_A_LEASE,
-        )
-    ),
+    "postgresql": Prepared(_CLAIM_BASE.where(*_PG_CLAIM_RULES)),
 }
+
+
+def _sql_gold_turn() -> ColumnElement:
+    """:func:`is_gold_turn` of the rater's next assignment at rate :p_rate, in SQL (the same
+    float arithmetic): whether the claim sent with the rater-state statement, before the
+    rater's count is known here, should look for a gold pair."""
+    n = select(func.count(Assignment.id)).where(Assignment.rater_id == _RATER).scalar_subquery()
+    rate, eps = bindparam("p_rate", type_=Float()), literal(1e-9, Float())
+    return func.floor((n + 1) * rate + eps) > func.floor(n * rate + eps)
+
+
+# The claim of the kind the rater's turn asks for: sent together with _PG_RATER_STATE.
+_PG_CLAIM_TURN = Prepared(_CLAIM_ANY.where(Query.is_gold == _sql_gold_turn(), *_PG_CLAIM_RULES))
 
 _USED = Prepared(
     select(judgement_count(Query.id) + live_lease_count(Query.id, _NOW)).where(Query.id == _QUERY)
@@ -522,8 +535,10 @@ def _lease_best(
     gold: bool,
     now: datetime,
     expires: datetime,
+    claimed=None,
 ) -> Lease | None:
-    """Lease the rater the best eligible query of one kind; None if there is none."""
+    """Lease the rater the best eligible query of one kind; None if there is none.
+    ``claimed``: a row of that kind already claimed (locked) for them, tried first."""
     params = {"p_rater": rater_id, "p_now": now, "p_gold": gold}
     if dialect != "postgresql":
         # The one writer holds the database from the SELECT on: the first row stands.
@@ -534,7 +549,10 @@ def _lease_best(
         return _lease(row, order, now, expires)
     tried: list[int] = []
     for _ in range(_MAX_CANDIDATES):
-        row = _CLAIM[dialect].first(conn, {**params, "p_tried": tried})  # locks the row
+        if claimed is None:
+            row = _CLAIM[dialect].first(conn, {**params, "p_tried": tried})  # locks the row
+        else:
+            row, claimed = claimed, None
         if row is None:
             return None
         # The claim's snapshot predates its row lock: the lease is written only if a count
@@ -587,14 +605,27 @@ def next_pair(
     """Lease the rater a pair (or return the one they already hold); None if none is left."""
     conn = _connection(session)
     dialect = conn.dialect.name
+    claimed = None
     if dialect == "postgresql":
-        # Lock the rater, and read their lease and assignment count, in one round trip.
-        state = _PG_RATER_STATE.first(conn, {"p_rater": rater_id, "p_now": now})
-        if state is None:
+        # Lock the rater, and read their lease and assignment count; then (a statement of
+        # its own, so it sees what committed while the lock was awaited) claim the best
+        # pair of the kind their turn asks for: both in one round trip. A rater holding a
+        # lease claims nothing.
+        states, claims = rows_together(
+            conn,
+            (_PG_RATER_STATE, {"p_rater": rater_id, "p_now": now}),
+            (
+                _PG_CLAIM_TURN,
+                {"p_rater": rater_id, "p_now": now, "p_rate": gold_rate, "p_tried": []},
+            ),
+        )
+        if not states:
             raise NotFound(f"no rater with id {rater_id}")
+        state = states[0]
         if state.query_id is not None:
             return Lease(**{name: getattr(state, name) for name in _LEASE_FIELDS})
         n_assigned = state.n_assigned
+        claimed = claims[0] if claims else None
     else:
         held = _live_lease(conn, rater_id, now)
         if held is not None:
@@ -608,7 +639,9 @@ def next_pair(
         kinds = (False,)
     expires = now + timedelta(seconds=lease_seconds)
     for gold in kinds:
-        lease = _lease_best(conn, dialect, rater_id, gold, now, expires)
+        # (A claim found nothing, or one of the other kind: the kinds are tried as usual.)
+        first = claimed if claimed is not None and claimed.is_gold == gold else None
+        lease = _lease_best(conn, dialect, rater_id, gold, now, expires, first)
         if lease is not None:
             return lease
     if dialect == "postgresql":
