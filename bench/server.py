@@ -12,10 +12,11 @@ For each backend it
    default settings: SQLite ``synchronous=FULL``, gold rate 0.1);
 3. through the HTTP API: creates a trainer (operator) account, registers the segments and
    the queries (K judgements each, some gold), and creates the raters;
-4. runs the raters, one thread and one keep-alive HTTP connection each (the standard
-   library's http.client by default, ``--client httpx`` for httpx), for ``--duration``
-   seconds: each loops ``POST /pairs/next`` -> ``POST /judgements`` with a label drawn from a
-   hidden ground-truth score (Bradley-Terry with a tie band; see :class:`SyntheticRater`);
+4. runs the raters for ``--duration`` seconds, each on its own keep-alive HTTP/1.1
+   connection: by default every rater is a coroutine on one asyncio event loop in one thread
+   (``--client asyncio``); ``--client stdlib`` (http.client) or ``--client httpx`` give each
+   rater a thread instead. Each loops ``POST /pairs/next`` -> ``POST /judgements`` with a
+   label drawn from a hidden ground-truth score (Bradley-Terry with a tie band; see :class:`SyntheticRater`);
 5. stops the clients, then reads the judgements table directly (not through the API) and
    checks that every acknowledged judgement is stored exactly once.
 
@@ -33,7 +34,8 @@ under the wrong (query, rater) -- missed speed targets only show in ``targets_me
 
 The clients run in this process, on the same cores as the server: client CPU time is part
 of what limits the numbers (``client_cpu_s`` / ``server_cpu_s`` / ``postgres_cpu_s`` say how
-the time split, ``total_cpu_ms_per_judgement`` what one judgement costs the machine).
+the time split, ``total_cpu_ms_per_judgement`` what one judgement costs the machine). The
+asyncio client costs about a quarter of the CPU per judgement of 50 http.client threads.
 """
 
 from __future__ import annotations

@@ -21,7 +21,9 @@ The writer and group commit
 job rolls back alone, exactly as if it had had its own transaction), COMMITs once and only
 then hands each job its result. So a caller never sees a result before the commit that made
 it durable, and with ``synchronous=FULL`` one fsync serves a whole batch instead of one per
-judgement. Async callers (the hot API routes) await the result without occupying a thread.
+judgement. On PostgreSQL a batch of ``orm=False`` jobs runs without savepoints first (each
+is a round trip); only a batch in which a job failed is rolled back and run again, each job
+in its savepoint. Async callers (the hot API routes) await the result without occupying a thread.
 
 On SQLite, the Core-only (``orm=False``) jobs of coroutines are batched the same way but
 run by the event loop itself (:class:`_LoopWriter`), with only the COMMIT in a thread: in a
