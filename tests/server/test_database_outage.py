@@ -26,7 +26,10 @@ from server.client import ApiClient
 from server.db import Database
 from server.db.models import Assignment, Query
 
-PAIRS, K, RATERS = 16, 2, 2
+# Enough pairs, and enough thinking per pair, that the raters are still labelling when the
+# outage starts, also against a fast server on a busy machine (with 16 pairs and 50 ms they
+# could finish before `pg_ctl stop` had taken the database away).
+PAIRS, K, RATERS = 30, 2, 2
 V = "/api/v1"
 OUTAGE_S = 2.0
 
@@ -54,7 +57,7 @@ def test_postgresql_stopped_during_labelling_loses_nothing(private_postgres, tmp
         )  # fmt: skip
         raters = subprocess.Popen(
             [sys.executable, "-m", "fapl", "rate", "--url", s.base_url, "--token-file",
-             str(token_file), "--synthetic", str(RATERS), "--seed", "7", "--think-ms", "50",
+             str(token_file), "--synthetic", str(RATERS), "--seed", "7", "--think-ms", "150",
              "--poll", "0.2", "--idle-exit", "1.5"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
         )  # fmt: skip
