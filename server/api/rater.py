@@ -157,7 +157,9 @@ def upcoming(user: RaterUser, ctx: Ctx, limit: limit_param(10) = 2) -> Upcoming:
 
 
 @router.get(
-    "/segments/{segment_id}/records",
+    # :path: a segment id may hold "/" (e.g. run-3/ep12/40+25), which arrives as %2F and is
+    # decoded before routing.
+    "/segments/{segment_id:path}/records",
     response_class=StreamingResponse,
     responses={
         200: {

@@ -649,6 +649,51 @@ def test_replay_streams_the_stored_records(make_api, tmp_path):
     assert api.client.get(url).status_code == 401
 
 
+def test_a_segment_id_with_slashes_replays_through_its_replay_url(make_api, tmp_path):
+    # The store allows "/" in ids (run-3/ep12/40+25); the replay URL quotes it as %2F,
+    # which the server decodes before routing.
+    import numpy as np
+
+    from server.store import SegmentStore
+    from server.store.synthetic import random_segment
+
+    store = SegmentStore(tmp_path / "store", create=True)
+    rng = np.random.default_rng(3)
+    segs = [
+        random_segment(rng, length=4, n_humans=2, segment_id=f"run-3/ep{e}/0+4") for e in (1, 2)
+    ]
+    path = store.write_segments(segs)
+    api = make_api(gold_rate=0.0, store_dir=tmp_path / "store")
+    rows = [
+        {
+            "id": s.meta.segment_id,
+            "episode": 0,
+            "source": "policy",
+            "start_step": 0,
+            "length": 4,
+            "store_file": path.name,
+        }
+        for s in segs
+    ]
+    assert (
+        api.client.post(f"{V}/segments", json={"segments": rows}, headers=api.admin).status_code
+        == 200
+    )
+    api.add_queries([{"segment_a": segs[0].meta.segment_id, "segment_b": segs[1].meta.segment_id}])
+    h = api.add_rater("slashes")
+    pair = api.next_pair(h)
+    for side in ("segment_a", "segment_b"):
+        url = pair[side]["replay_url"]
+        assert "%2F" in url
+        r = api.client.get(url, headers=h)
+        assert r.status_code == 200, r.text
+        seg = next(s for s in segs if s.meta.segment_id == pair[side]["id"])
+        assert [json.loads(x) for x in r.text.splitlines()] == [
+            rec.rater_view().to_json() for rec in seg.records
+        ]
+    assert api.client.get(f"{V}/segments/run-3/ep9/0+4/records", headers=h).status_code == 404
+
+
 def test_replay_without_a_store_directory_is_503(make_api, tmp_path):
     api = make_api(store_dir=tmp_path / "no-store-here")
     api.add_segments(1)
