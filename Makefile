@@ -49,9 +49,12 @@ $(CHROMIUM):
 	@echo "installing Debian's chromium for the browser tests (tests/web)"
 	apt-get install -y chromium || (apt-get update && apt-get install -y chromium)
 
-# The whole default suite (slow learning tests excluded: see test-slow).
+# The whole default suite (slow learning tests excluded: see test-slow), on every core the
+# machine gives (pytest-xdist; TEST_JOBS=1 runs it in one process). worksteal balances the
+# workers as they go; tests marked `long` start first (tests/conftest.py).
+TEST_JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 test: $(STAMP) $(NODE_STAMP) $(CHROMIUM)
-	$(PY) -m pytest -m "not slow" -q
+	$(PY) -m pytest -m "not slow" -q -n $(TEST_JOBS) --dist worksteal
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow -q

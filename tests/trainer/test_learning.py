@@ -100,6 +100,8 @@ def learnt(tmp_path_factory):
     return straight, runs
 
 
+@pytest.mark.long
+@pytest.mark.timeout(1800)  # its fixture trains two agents: ~5 min alone, more beside a busy worker
 def test_sac_with_demonstrations_is_more_comfortable_than_straight_to_goal(learnt):
     (_, _, s_discomfort), runs = learnt
     # each seed on its own: less discomfort than straight-to-goal (0.029 / 0.024 vs 0.037)
