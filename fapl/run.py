@@ -22,7 +22,8 @@ One command that leaves a newcomer with a working service to look at and label:
 7. starts the web UI (``fapl web``, on ``--ui-port``), a trainer worker (``fapl worker``)
    and ``fapl serve`` on those defaults, and prints two links into the UI: the rater's
    invite link and the admin's. ``--synthetic N`` adds N synthetic raters, so the loop
-   learns with nobody at the keyboard.
+   learns with nobody at the keyboard. ``--no-ui`` serves the API without the web UI; the
+   worker, the demo job and the synthetic raters run all the same.
 
 Every step is idempotent: running it again reuses the database, the store, the pairs and
 the animation, and only serves.
@@ -39,7 +40,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 SEGMENT_LENGTH = 35  # the paper's segment length (about 9 s at dt = 0.25 s)
@@ -92,7 +94,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="port of the web UI (8001; any free one when --api-port is 0)",
     )
-    p.add_argument("--no-ui", action="store_true", help="serve the API only, without the web UI")
+    p.add_argument(
+        "--no-ui",
+        action="store_true",
+        help="serve without the web UI (the worker and --synthetic raters still run)",
+    )
     p.add_argument(
         "--synthetic",
         type=int,
@@ -317,7 +323,7 @@ def _run(args: argparse.Namespace) -> int:
             )
         else:
             _say(f"{n_queries} pairs already registered in {db_path}")
-        if not (args.no_demo_job or args.no_worker or args.no_ui or args.no_serve):
+        if not (args.no_demo_job or args.no_worker or args.no_serve):
             status = _queue_demo_job(db, admin_id, args)
             if status:
                 return status
@@ -343,12 +349,14 @@ def _run(args: argparse.Namespace) -> int:
         _say(f"ready; serve with: {fapl} " + " ".join(serve))
         return 0
     if args.no_ui:
-        port = "PORT" if args.api_port == 0 else args.api_port
-        _say(
-            f"serving; open http://{args.host}:{port}/ (API docs at /docs, the admin token "
-            f"in {token_file}); Ctrl-C stops"
-        )
-        return fapl_main(serve)
+        api_port = args.api_port or _free_port(args.host)
+        serve[serve.index("--api-port") + 1] = str(api_port)
+        with _worker_and_raters(args, f"http://{args.host}:{api_port}", token_file):
+            _say(
+                f"serving; open http://{args.host}:{api_port}/ (API docs at /docs, the admin "
+                f"token in {token_file}); Ctrl-C stops"
+            )
+            return fapl_main(serve)
     return _serve_with_ui(args, serve, db_url, token_file, root / "rater-token")
 
 
@@ -500,11 +508,26 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
     except OSError as exc:
         print(f"fapl run: the web UI: {exc} (choose another with --ui-port)", file=sys.stderr)
         return 1
-    worker = (
-        None
-        if args.no_worker
-        else LocalWorker(f"http://{args.host}:{api_port}", admin_file, args.dir)
-    )
+    try:
+        with _worker_and_raters(args, f"http://{args.host}:{api_port}", admin_file):
+            _say(f"web UI on {ui.url}")
+            _say(f"  rater link: {ui.invite_link(rater)}")
+            if admin_file.exists():
+                _say(f"  admin link: {ui.invite_link(admin_file.read_text().strip())}")
+            _say(
+                f"serving; open {ui.url}/ to label, http://{args.host}:{api_port}/ for the API "
+                "(docs at /docs); Ctrl-C stops"
+            )
+            return fapl_main(serve + ["--ui-url", ui.url, "--public-url", ui.public_url])
+    finally:
+        ui.stop()
+
+
+@contextmanager
+def _worker_and_raters(args: argparse.Namespace, api_url: str, admin_file: Path) -> Iterator[None]:
+    """The local trainer worker (unless ``--no-worker``) and the ``--synthetic`` raters, for
+    as long as the service runs, with or without the web UI; stopped on the way out."""
+    worker = None if args.no_worker else LocalWorker(api_url, admin_file, args.dir)
     raters = None
     try:
         if worker is not None:
@@ -514,21 +537,13 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
             with open(log_path, "a") as log:
                 raters = subprocess.Popen(
                     [sys.executable, "-m", "fapl", "rate", "--synthetic", str(args.synthetic),
-                     "--url", f"http://{args.host}:{api_port}", "--token-file", str(admin_file),
+                     "--url", api_url, "--token-file", str(admin_file),
                      "--seed", str(args.seed), "--exit-with-parent"],
                     stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                     start_new_session=True,
                 )  # fmt: skip
             _say(f"{args.synthetic} synthetic raters labelling (log {log_path})")
-        _say(f"web UI on {ui.url}")
-        _say(f"  rater link: {ui.invite_link(rater)}")
-        if admin_file.exists():
-            _say(f"  admin link: {ui.invite_link(admin_file.read_text().strip())}")
-        _say(
-            f"serving; open {ui.url}/ to label, http://{args.host}:{api_port}/ for the API "
-            "(docs at /docs); Ctrl-C stops"
-        )
-        return fapl_main(serve + ["--ui-url", ui.url, "--public-url", ui.public_url])
+        yield
     finally:
         if raters is not None and raters.poll() is None:
             # each rater stops after its current pair (SIGTERM: fapl rate takes it as
@@ -540,4 +555,3 @@ def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_
                 raters.kill()
         if worker is not None:
             worker.stop()
-        ui.stop()

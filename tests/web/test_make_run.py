@@ -107,12 +107,15 @@ def test_fapl_run_serves_the_ui_and_prints_a_rater_and_an_admin_link(tmp_path, p
     # With --synthetic 1 a synthetic rater labels the demo pairs and the demo FAPL job's
     # (here a tiny one) through the API: the job asks its pairs of the service, gets them
     # judged, refits its reward and finishes. (A run of its own, in a fresh directory: in
-    # the first the rater would label every pair before the browser's rater had one.)
+    # the first the rater would label every pair before the browser's rater had one.) With
+    # --no-ui: the worker, the demo job and the raters run without the web UI too.
     tiny = tmp_path / "tiny.json"
     tiny.write_text(json.dumps(TINY_DEMO_JOB))
     proc, log, text = start_fapl_run(
-        tmp_path, "run2.log", "--synthetic", "1", "--demo-job-config", str(tiny), runs="runs2"
-    )
+        tmp_path, "run2.log", "--synthetic", "1", "--demo-job-config", str(tiny), "--no-ui",
+        runs="runs2",
+    )  # fmt: skip
+    assert "web UI on" not in text and "trainer worker started" in text
     try:
         api = re.search(r"listening on (\S+)", text).group(1)
         token = (tmp_path / "runs2" / "admin-token").read_text().strip()

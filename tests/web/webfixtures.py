@@ -35,6 +35,9 @@ import pytest
 def _server_fixtures():
     """tests/server/conftest.py, loaded under its own name (both files are "conftest")."""
     path = Path(__file__).resolve().parents[1] / "server" / "conftest.py"
+    # its own imports (private_postgres) live beside it: also when tests/web runs alone
+    if str(path.parent) not in sys.path:
+        sys.path.append(str(path.parent))
     spec = importlib.util.spec_from_file_location("fapl_server_test_fixtures", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
