@@ -17,6 +17,10 @@ The script does what viser's client cannot be asked to do:
    those keys are hotkeys (tele-op, scrubbing), so they stop at the page's root element:
    the hotkeys, registered there, still see them; the camera, listening further up, does
    not.
+4. **Software WebGL.** Where the browser has no GPU and draws WebGL on its CPU
+   (SwiftShader, llvmpipe), the scene's canvas is created without multisampling
+   (``antialias: false``): on a CPU it is a good part of every frame's cost. A browser
+   with a GPU gets viser's canvas unchanged.
 
 Everything else is viser's client exactly as its wheel ships it (one self-contained
 ``index.html``, which loads nothing from outside the machine).
@@ -65,6 +69,31 @@ _SCRIPT = """<script>
     var typing = t && (t.tagName === "INPUT" || t.tagName === "TEXTAREA" || t.isContentEditable);
     if (!typing && CAMERA_KEYS.test(e.code)) { e.stopPropagation(); }
   });
+  // Without a GPU (SwiftShader, llvmpipe) the browser's CPU draws every WebGL frame, and
+  // multisampling is a good share of each: there the scene is drawn without it.
+  var getContext = HTMLCanvasElement.prototype.getContext;
+  var software = null;
+  var isSoftware = function () {
+    if (software !== null) { return software; }
+    software = false;
+    try {
+      var gl = getContext.call(document.createElement("canvas"), "webgl2");
+      if (gl) {
+        var info = gl.getExtension("WEBGL_debug_renderer_info");
+        var name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+        software = /SwiftShader|llvmpipe|softpipe|Software/i.test(name);
+        var lose = gl.getExtension("WEBGL_lose_context");
+        if (lose) { lose.loseContext(); }
+      }
+    } catch (e) {}
+    return software;
+  };
+  HTMLCanvasElement.prototype.getContext = function (type, attrs) {
+    if ((type === "webgl2" || type === "webgl") && isSoftware()) {
+      attrs = Object.assign({}, attrs || {}, {antialias: false});
+    }
+    return getContext.call(this, type, attrs);
+  };
 })();
 </script>"""
 SCRIPT = _SCRIPT.replace("__TOKEN_KEY__", json.dumps(VISER_STORAGE_PREFIX + TOKEN_KEY))
