@@ -43,7 +43,6 @@ COLOURS = {
     "fov": (255, 221, 87),
     "comfort": (255, 127, 14),
     "collision": (214, 39, 40),
-    "arena": (236, 238, 242),
     "bounds": (90, 90, 90),
     "trail": (31, 119, 180),
     "heading": (20, 20, 20),
@@ -198,14 +197,6 @@ class PairScene:
         x0, x1, y0, y1 = ARENA
         m = len(offsets)
         for i, (dx, text) in enumerate(zip(offsets, labels, strict=True)):
-            scene.add_box(
-                f"{prefix}/arena{i}/floor",
-                dimensions=(x1 - x0, y1 - y0, 0.02),
-                position=(dx + (x0 + x1) / 2, (y0 + y1) / 2, -0.03),
-                color=COLOURS["arena"],
-                cast_shadow=False,
-                receive_shadow=False,
-            )
             corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]) + [dx, 0]
             segs = np.stack([corners, np.roll(corners, -1, 0)], 1)
             scene.add_line_segments(

@@ -162,16 +162,17 @@ def _canvas_box(page):
 
 
 def _classes(img: np.ndarray) -> dict[str, int]:
-    """Pixels by what they show. The renderer tone-maps (the arena's (236, 238, 242) comes
-    out about (218, 219, 220)), so colours are told apart by hue: the robot is the blue one,
-    humans the robot sees are green, those it does not are mid grey, the floor light grey."""
+    """Pixels by what they show. The renderer tone-maps meshes, so their colours are told
+    apart by hue: the robot is the blue one, humans the robot sees are green. The arenas'
+    bounds are dark grey lines (90, 90, 90) on the white page (the arenas have no floor
+    fill: in software WebGL it cost a third of every frame)."""
     r, g, b = (img[..., i].astype(int) for i in range(3))
     grey = (np.abs(r - g) < 8) & (np.abs(g - b) < 8)
     return {
         "robot": int(((b > r + 50) & (b > g + 15)).sum()),
         "human_seen": int(((g > r + 30) & (g > b + 30)).sum()),
-        "human_unseen": int((grey & (r > 140) & (r < 200)).sum()),
-        "floor": int((grey & (r >= 205) & (r < 235)).sum()),
+        "bounds": int((grey & (r >= 70) & (r < 120)).sum()),
+        "background": int((grey & (r >= 250)).sum()),
     }
 
 
@@ -203,8 +204,9 @@ def test_a_screenshot_shows_both_segments_robots_and_humans(
     for side, half in halves.items():
         seen = _classes(half)
         assert seen["robot"] >= 30, (side, seen, str(path))  # a 0.3 m disc is ~60 px here
-        assert seen["human_seen"] + seen["human_unseen"] >= 100, (side, seen, str(path))
-        assert seen["floor"] > 50_000, (side, seen, str(path))
+        assert seen["human_seen"] >= 100, (side, seen, str(path))  # this seed: some in view
+        assert seen["bounds"] >= 500, (side, seen, str(path))  # 2 px lines round each arena
+        assert seen["background"] > 50_000, (side, seen, str(path))
 
 
 def test_bad_input_gets_a_clear_message_and_nothing_wrong_is_stored(
