@@ -226,6 +226,10 @@ def main(argv: list[str] | None = None) -> int:
             both = measure_latency(browser, ui_url, rater, args.pairs)
             lat = [d for d, _ in both]
             text = [t for _, t in both]
+            log(
+                f"next pair: median {statistics.median(lat):.1f} ms, p95 "
+                f"{np.percentile(lat, 95):.1f} ms (text {statistics.median(text):.1f} ms)"
+            )
             log(f"CPU with {args.clients} clients at {args.tick_hz:g} Hz ...")
             playing, idle = measure_cpu(browser, ui_url, ui_proc.pid, others, args.seconds)
             browser.close()
