@@ -115,13 +115,36 @@ class RewardEnsemble(nn.Module):
                 activation="leaky_relu",
                 negative_slope=negative_slope,
             )
+        # input normalisation x -> (x - shift) / scale (identity until set_normalisation)
+        self.register_buffer("input_shift", torch.zeros(obs_dim + action_dim))
+        self.register_buffer("input_scale", torch.ones(obs_dim + action_dim))
+
+    def set_normalisation(self, shift: np.ndarray | Tensor, scale: np.ndarray | Tensor) -> None:
+        """Inputs are read as ``(x - shift) / scale`` from now on (each (D + A,); scale > 0)."""
+        width = self.obs_dim + self.action_dim
+        sh = torch.as_tensor(shift, dtype=torch.float32).reshape(-1)
+        sc = torch.as_tensor(scale, dtype=torch.float32).reshape(-1)
+        if sh.shape != (width,) or sc.shape != (width,):
+            raise ValueError(
+                f"shift and scale must be ({width},), got {tuple(sh.shape)}, {tuple(sc.shape)}"
+            )
+        if not bool((sc > 0).all()) or not bool(
+            torch.isfinite(sh).all() & torch.isfinite(sc).all()
+        ):
+            raise ValueError("scale must be finite and > 0, shift finite")
+        self.input_shift.copy_(sh)
+        self.input_scale.copy_(sc)
+
+    def normalise(self, x: Tensor) -> Tensor:
+        """Rows x (..., D + A) as the network reads them."""
+        return (x - self.input_shift) / self.input_scale
 
     def _out(self, r: Tensor) -> Tensor:
         return torch.tanh(r) if self.output == "tanh" else r
 
     def forward(self, obs: Tensor, actions: Tensor) -> Tensor:
         """Differentiable rewards of every member, (M, B), for obs (B, D), actions (B, A)."""
-        return self._out(self.net(torch.cat([obs, actions], dim=-1)))
+        return self._out(self.net(self.normalise(torch.cat([obs, actions], dim=-1))))
 
     @torch.inference_mode()
     def predict(
@@ -171,6 +194,7 @@ class RewardEnsemble(nn.Module):
         w0 = ws[0].permute(1, 0, 2).reshape(in_dim, m * width).contiguous()
         b0 = bs[0].reshape(1, m * width)
         slope = self.net.negative_slope
+        shift, scale = self.input_shift.to(dtype), self.input_scale.to(dtype)
         out = torch.empty(m, n)
         x = torch.empty(min(chunk_size, max(n, 1)), in_dim, dtype=dtype)
         for start in range(0, n, chunk_size):
@@ -178,6 +202,7 @@ class RewardEnsemble(nn.Module):
             xc = x[: stop - start]
             xc[:, : self.obs_dim] = obs_t[start:stop]
             xc[:, self.obs_dim :] = act_t[start:stop]
+            xc.sub_(shift).div_(scale)
             h = torch.addmm(b0, xc, w0)
             F.leaky_relu_(h, slope)
             h = h.view(stop - start, m, width).transpose(0, 1).contiguous()  # (M, c, h)
@@ -205,6 +230,7 @@ class RewardEnsemble(nn.Module):
             [b[j, 0].contiguous().to(dtype) for b in self.net.biases] for j in range(self.members)
         ]
         n = obs.shape[0]
+        shift, scale = self.input_shift.to(dtype), self.input_scale.to(dtype)
         out = torch.empty(self.members, n)
         x = torch.empty(min(chunk_size, max(n, 1)), self.obs_dim + self.action_dim, dtype=dtype)
         for start in range(0, n, chunk_size):
@@ -212,6 +238,7 @@ class RewardEnsemble(nn.Module):
             xc = x[: stop - start]
             xc[:, : self.obs_dim] = obs[start:stop]
             xc[:, self.obs_dim :] = actions[start:stop]
+            xc.sub_(shift).div_(scale)
             for j in range(self.members):
                 h = xc
                 for i in range(last):

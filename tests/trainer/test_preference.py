@@ -19,14 +19,19 @@ from trainer.preference.learn import (
     FitConfig,
     RewardLearner,
     bt_loss,
-    event_reward_fn,
+    inputs_reward_fn,
     member_returns,
     segment_returns,
 )
 from trainer.preference.metrics import collision_auc, spearman
 from trainer.preference.raters import RaterKnobs, SyntheticRater
 from trainer.preference.score import TERMS, ScoreWeights, segment_scores, step_scores
-from trainer.preference.segments import cut_windows, rollout_segments
+from trainer.preference.segments import (
+    EVENT_FEATURES,
+    cut_windows,
+    event_features,
+    rollout_segments,
+)
 from trainer.preference.selection import candidate_pairs, pair_probabilities, select_pairs
 from trainer.preference.source import Judgement, JudgementSource, Pair
 from trainer.preference.synthetic import SyntheticSource
@@ -305,9 +310,9 @@ def test_relabel_equals_predicting_row_by_row(small_set):
         buf.rewards.reshape(9, 35).astype(np.float64).sum(1), got, rtol=1e-5, atol=1e-5
     )
     # with the events as inputs: the buffer's events give the rows the fit saw
-    ev_model = RewardEnsemble(38, 2, members=3, hidden=32, seed=3)
-    ev_feats = small_set.features(events=True)
-    assert ev_feats.shape == (9, 35, 40)
+    ev_model = RewardEnsemble(35 + len(EVENT_FEATURES), 2, members=3, hidden=32, seed=3)
+    ev_feats = small_set.features(inputs="observation+events")
+    assert ev_feats.shape == (9, 35, 35 + len(EVENT_FEATURES) + 2)
     ev_buf = ReplayBuffer(len(rows), 35, 2, name="EB")
     arrays = [s.arrays() for s in small_set.segments]
     ev_buf.add(
@@ -323,7 +328,7 @@ def test_relabel_equals_predicting_row_by_row(small_set):
         episode=0,
         step=np.arange(len(rows)),
     )
-    ev_buf.relabel(event_reward_fn(ev_model), batch_size=100)
+    ev_buf.relabel(inputs_reward_fn(ev_model, "observation+events"), batch_size=100)
     np.testing.assert_allclose(
         ev_buf.rewards.reshape(9, 35).astype(np.float64).sum(1),
         segment_returns(ev_model, ev_feats),
@@ -373,3 +378,66 @@ def test_metrics():
     assert spearman(np.array([1, 2, 3.0]), np.array([10, 20, 15.0])) == pytest.approx(0.5)
     assert collision_auc(np.array([3.0, 2.0, 1.0, 0.0]), np.array([0, 0, 1, 1], bool)) == 1.0
     assert collision_auc(np.array([1.0, 1.0]), np.array([0, 1], bool)) == 0.5
+
+
+def test_learner_standardises_the_inputs_once_leaving_event_columns_alone():
+    feats, true, pairs, prefs = _toy()
+    feats = feats * np.array([1.0, 5.0, 0.01, 1.0], dtype=np.float32) + 3.0
+    feats[:, :, 2] = (feats[:, :, 2] > 3.0).astype(np.float32)  # a 0/1 column: an event
+    model = RewardEnsemble(2, 2, members=2, hidden=8, seed=0)
+    learner = RewardLearner(model, FitConfig(max_epochs=3, min_epochs=0, min_val=1000))
+    learner.fit(feats, pairs, prefs, np.random.default_rng(0))
+    rows = feats[np.unique(pairs)].reshape(-1, 4).astype(np.float64)
+    np.testing.assert_allclose(
+        model.input_shift.numpy(), [*rows.mean(0)[:2], 0.0, rows[:, 3].mean()], rtol=1e-5
+    )
+    np.testing.assert_allclose(
+        model.input_scale.numpy(), [*rows.std(0)[:2], 1.0, rows[:, 3].std()], rtol=1e-5
+    )
+    # the relabelling path reads the inputs as the fit did
+    x = torch.as_tensor(feats[:3].reshape(-1, 4))
+    np.testing.assert_allclose(
+        model.predict(x[:, :2], x[:, 2:], reduce="none"),
+        model(x[:, :2], x[:, 2:]).detach().numpy(),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(
+        model.predict(x[:, :2], x[:, 2:], reduce="none", backend="aten"),
+        model(x[:, :2], x[:, 2:]).detach().numpy(),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    # a warm-started refit keeps them (the learnt function does not move under it)
+    before = model.input_shift.clone(), model.input_scale.clone()
+    learner.fit(feats * 2, pairs, prefs, np.random.default_rng(1))
+    assert torch.equal(model.input_shift, before[0]) and torch.equal(model.input_scale, before[1])
+    # and they are part of the checkpointed state
+    again = RewardLearner(RewardEnsemble(2, 2, members=2, hidden=8, seed=5))
+    again.load_state_dict(learner.state_dict())
+    assert torch.equal(again.model.input_scale, model.input_scale)
+    with pytest.raises(ValueError, match="scale"):
+        model.set_normalisation(np.zeros(4), np.array([1.0, 0.0, 1.0, 1.0]))
+
+
+def test_event_features_by_hand():
+    obs = np.zeros((3, 35), dtype=np.float32)
+    obs[:, 4:6] = [0.0, 0.0]  # robot at the origin
+    obs[:, 8:10] = [0.0, 4.0]  # goal straight ahead (+y)
+    obs[:, 0:2] = [[0.0, 1.0], [0.0, 1.0], [1.0, 0.0]]  # velocity at the start of the step
+    actions = np.array([[0.0, 1.0], [0.0, 0.0], [0.6, 0.8]], dtype=np.float32)
+    ev = event_features(
+        obs,
+        actions,
+        np.array([False, True, False]),
+        np.array([False, False, True]),
+        np.array([1.0, -0.1, np.inf]),
+    )
+    assert ev.shape == (3, len(EVENT_FEATURES)) and ev.dtype == np.float32
+    col = {name: ev[:, k] for k, name in enumerate(EVENT_FEATURES)}
+    np.testing.assert_allclose(col["collision"], [0, 1, 0])
+    np.testing.assert_allclose(col["goal"], [0, 0, 1])
+    np.testing.assert_allclose(col["min_distance"], [1.0, -0.1, 2.0])
+    np.testing.assert_allclose(col["intrusion"], [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(col["goal_speed"], [1.0, 0.0, 0.8], atol=1e-6)
+    np.testing.assert_allclose(col["speed_change"], [0.0, 1.0, np.hypot(0.4, 0.8)], atol=1e-6)

@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from trainer.preference.segments import event_features
+from trainer.preference.segments import input_rows, input_width
 from trainer.reward import Events, RewardFn
 from trainer.reward_model import RewardEnsemble
 
@@ -58,7 +58,7 @@ __all__ = [
     "FitConfig",
     "FitReport",
     "RewardLearner",
-    "event_reward_fn",
+    "inputs_reward_fn",
 ]
 
 
@@ -75,7 +75,7 @@ def _rewards(model: RewardEnsemble, x: Tensor) -> Tensor:
     """Every member's reward of rows x, (M, ..., in) -> (M, ...); differentiable."""
     m = model.members
     lead = x.shape[1:-1]
-    r = model.net(x.reshape(m, -1, x.shape[-1]))
+    r = model.net(model.normalise(x.reshape(m, -1, x.shape[-1])))
     r = torch.tanh(r) if model.output == "tanh" else r
     return r.reshape(m, *lead)
 
@@ -124,6 +124,7 @@ class FitConfig:
     val_fraction: float = 0.2
     min_val: int = 20
     weight_decay: float = 0.0
+    normalise: bool = True
 
     def __post_init__(self) -> None:
         if not self.lr > 0:
@@ -179,6 +180,15 @@ class RewardLearner:
         self.optimizer.load_state_dict(state["optimizer"])
         self.is_val = np.asarray(state["is_val"], dtype=bool).copy()
 
+    def _set_normalisation(self, features: np.ndarray) -> None:
+        """Standardise the inputs by the rows of the first fit's labelled segments; columns
+        that are (nearly) constant there, and 0/1 columns (events), are left as they are."""
+        rows = features.reshape(-1, features.shape[-1]).astype(np.float64)
+        shift, scale = rows.mean(axis=0), rows.std(axis=0)
+        keep = (scale < 1e-6) | np.all((rows == 0) | (rows == 1), axis=0)
+        shift[keep], scale[keep] = 0.0, 1.0
+        self.model.set_normalisation(shift, scale)
+
     def _losses(self, feats: Tensor, pairs: np.ndarray, prefs: Tensor) -> tuple[float, float]:
         """Ensemble-mean BT loss and accuracy of the mean P on ``pairs`` (no gradient)."""
         with torch.no_grad():
@@ -219,6 +229,8 @@ class RewardLearner:
         if len(self.is_val) > n:
             raise ValueError(f"fit got {n} labels, fewer than the {len(self.is_val)} seen before")
         new = n - len(self.is_val)
+        if c.normalise and len(self.is_val) == 0:
+            self._set_normalisation(np.asarray(features)[np.unique(pairs)])
         self.is_val = np.concatenate([self.is_val, rng.random(new) < c.val_fraction])
         validate = int(self.is_val.sum()) >= c.min_val
         train_idx = np.flatnonzero(~self.is_val) if validate else np.arange(n)
@@ -281,16 +293,22 @@ class RewardLearner:
         )
 
 
-def event_reward_fn(model: RewardEnsemble, *, precision: str = "fp32") -> RewardFn:
-    """The relabelling reward of a model fitted on ``SegmentSet.features(events=True)``:
-    each buffer row's observation gets the row's events appended
-    (:func:`trainer.preference.segments.event_features`) before the ensemble's mean reward
-    is predicted, so the buffers hold exactly the rewards the fit saw."""
+def inputs_reward_fn(
+    model: RewardEnsemble, inputs: str = "observation", *, precision: str = "fp32"
+) -> RewardFn:
+    """The relabelling reward of a model fitted on ``SegmentSet.features(inputs=inputs)``:
+    each buffer row's model input is built from the row as the fit's were
+    (:func:`trainer.preference.segments.input_rows`: its observation, action and events)
+    before the ensemble's mean reward is predicted, so the buffers hold exactly the rewards
+    the fit saw. With "observation" it is ``model.as_reward_fn()``."""
+    if inputs == "observation":
+        return model.as_reward_fn(precision=precision)
+    input_width(inputs, 0)  # refuses unknown ones now, not mid-relabel
 
     def reward_fn(
         obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, events: Events
     ) -> np.ndarray:
-        ev = event_features(events.collision, events.goal, events.min_distance)
-        return model.predict(np.concatenate([obs, ev], axis=1), actions, precision=precision)
+        rows = input_rows(inputs, obs, actions, events.collision, events.goal, events.min_distance)
+        return model.predict(rows, actions, precision=precision)
 
     return reward_fn

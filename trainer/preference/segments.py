@@ -51,7 +51,7 @@ from envsim.evaluate import EvalPolicy, make_policy
 from envsim.scenarios import CrowdNavConfig, FaplConfig
 from envsim.state import FullState
 from server.store.segment import Segment
-from trainer.obs import ObsSpec
+from trainer.obs import GX, GY, PX, PY, VX, VY, ObsSpec
 
 __all__ = [
     "SEGMENT_LENGTH",
@@ -61,6 +61,10 @@ __all__ = [
     "cut_windows",
     "EVENT_FEATURES",
     "event_features",
+    "INTRUSION_MARGIN",
+    "INPUTS",
+    "input_width",
+    "input_rows",
 ]
 
 #: The paper's segment length, in steps.
@@ -179,25 +183,27 @@ class SegmentSet:
     def length(self) -> int:
         return int(self.obs.shape[1])
 
-    def features(self, *, events: bool = False) -> np.ndarray:
-        """(S, L, D + 2) float32: observation then action, the reward model's input rows.
-
-        With ``events`` the step's events the replay buffers also keep are appended to the
-        observation (before the action), :data:`EVENT_FEATURES`: (S, L, D + 3 + 2).
-        """
-        parts = [self.obs]
-        if events:
-            parts.append(self.event_features())
-        parts.append(self.actions)
-        return np.concatenate(parts, axis=-1)
+    def features(self, *, inputs: str = "observation") -> np.ndarray:
+        """(S, L, W + 2) float32: the reward model's input rows of ``inputs``
+        (:func:`input_rows`: the observation, :data:`EVENT_FEATURES` or both), then the action."""
+        s, length = len(self), self.length
+        if inputs == "observation":
+            return np.concatenate([self.obs, self.actions], axis=-1)
+        if inputs not in INPUTS:
+            raise ValueError(f"inputs must be one of {list(INPUTS)}, got {inputs!r}")
+        ev = self.event_features()
+        parts = [ev] if inputs == "events" else [self.obs, ev]
+        return np.concatenate([*parts, self.actions], axis=-1).reshape(s, length, -1)
 
     def event_features(self) -> np.ndarray:
-        """(S, L, 3) float32: collision, goal (0/1) and the closest surface distance to a
-        human clipped to [-0.5, 2] m, per step (:func:`event_features`)."""
+        """(S, L, 6) float32: the per-step inputs :func:`event_features` of every step (from
+        the segment's events and the rows' observation and action)."""
         out = np.empty((len(self), self.length, len(EVENT_FEATURES)), dtype=np.float32)
         for k, seg in enumerate(self.segments):
             a = seg.arrays()
-            out[k] = event_features(a.collision, a.goal, a.min_distance)
+            out[k] = event_features(
+                self.obs[k], self.actions[k], a.collision, a.goal, a.min_distance
+            )
         return out
 
     def subset(self, idx: Sequence[int] | np.ndarray) -> SegmentSet:
@@ -216,16 +222,84 @@ class SegmentSet:
         return np.array([s.meta.stats.collisions > 0 for s in self.segments], dtype=bool)
 
 
-#: The per-step events :meth:`SegmentSet.features` can append (what ReplayBuffer rows keep).
-EVENT_FEATURES = ("collision", "goal", "min_distance")
+#: The per-step inputs :func:`event_features` computes (:meth:`SegmentSet.features` and
+#: :func:`trainer.preference.learn.inputs_reward_fn` from a buffer row): what a person sees in
+#: the replay, made explicit from what a buffer row stores (its events and observation).
+EVENT_FEATURES = ("collision", "goal", "min_distance", "intrusion", "goal_speed", "speed_change")
+
+#: What the reward model may read of a step (``TrainConfig.reward_inputs``): "events" the
+#: :data:`EVENT_FEATURES`, "observation+events" the flat observation and them,
+#: "observation" the flat observation (masked to the field of view); the action always.
+INPUTS = ("events", "observation+events", "observation")
 
 
-def event_features(collision: np.ndarray, goal: np.ndarray, min_distance: np.ndarray) -> np.ndarray:
-    """(n, 3) float32 event inputs: collision, goal as 0/1, min_distance clipped to [-0.5, 2] m
-    (inf, no humans, becomes 2)."""
+def input_width(inputs: str, obs_dim: int) -> int:
+    """Width of :func:`input_rows` (the action not counted) for a flat observation of obs_dim."""
+    widths = {"events": 0, "observation+events": obs_dim, "observation": obs_dim}
+    if inputs not in widths:
+        raise ValueError(f"inputs must be one of {list(INPUTS)}, got {inputs!r}")
+    return widths[inputs] + (len(EVENT_FEATURES) if "events" in inputs else 0)
+
+
+def input_rows(
+    inputs: str,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    collision: np.ndarray,
+    goal: np.ndarray,
+    min_distance: np.ndarray,
+) -> np.ndarray:
+    """The reward model's "observation" part of n rows for ``inputs`` (:data:`INPUTS`), from
+    what a buffer row stores: (n, :func:`input_width`) float32 (the action goes after it)."""
+    if inputs == "observation":
+        return np.asarray(obs, dtype=np.float32)
+    input_width(inputs, 0)  # refuses unknown ones
+    ev = event_features(obs, actions, collision, goal, min_distance)
+    return ev if inputs == "events" else np.concatenate([obs, ev], axis=1).astype(np.float32)
+
+
+#: The comfort margin of the ``intrusion`` input, m (the paper's 0.3 m discomfort distance).
+INTRUSION_MARGIN = 0.3
+
+
+def event_features(
+    obs: np.ndarray,
+    actions: np.ndarray,
+    collision: np.ndarray,
+    goal: np.ndarray,
+    min_distance: np.ndarray,
+) -> np.ndarray:
+    """(n, 6) float32 per-step inputs (:data:`EVENT_FEATURES`) of n rows:
+
+    - ``collision``, ``goal``: the step's events as 0/1 (a person sees the touch, the arrival);
+    - ``min_distance``: the step's closest surface distance to *any* human (the env's, over
+      every human, in the field of view or not: the replay draws them all), clipped to
+      [-0.5, 2] m (inf, no humans, becomes 2);
+    - ``intrusion``: ``clip((0.3 - min_distance) / 0.3, 0, 1)``, how deep into the comfort
+      margin;
+    - ``goal_speed``: the action's velocity towards the goal, m/s (``a . (g - p) / |g - p|``
+      from the observation's robot position and goal; progress per step over the time step);
+    - ``speed_change``: ``|a - v|``, m/s, the action against the robot's velocity at the start
+      of the step (the observation's vx, vy): an abrupt stop or turn is a large change.
+    """
+    o = np.asarray(obs, dtype=np.float64)
+    a = np.asarray(actions, dtype=np.float64)
     d = np.clip(np.nan_to_num(np.asarray(min_distance, dtype=np.float64), posinf=2.0), -0.5, 2.0)
+    intrusion = np.clip((INTRUSION_MARGIN - d) / INTRUSION_MARGIN, 0.0, 1.0)
+    to_goal = o[:, [GX, GY]] - o[:, [PX, PY]]
+    dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+    goal_speed = (a * to_goal).sum(axis=1) / np.maximum(dist, 1e-6)
+    speed_change = np.hypot(*(a - o[:, [VX, VY]]).T)
     return np.stack(
-        [np.asarray(collision, dtype=np.float32), np.asarray(goal, dtype=np.float32), d], axis=-1
+        [
+            np.asarray(collision, dtype=np.float64),
+            np.asarray(goal, dtype=np.float64),
+            d,
+            intrusion,
+            goal_speed,
+            speed_change,
+        ],
+        axis=-1,
     ).astype(np.float32)
 
 
