@@ -8,7 +8,8 @@ different generators), scores them with the ground-truth social score
 (:mod:`trainer.preference.score`), and for each selection method runs active reward learning
 (:func:`trainer.preference.curve.reward_learning_curve`: rounds of ``--per-round`` queries,
 the first uniform, a deterministic synthetic rater, warm-started Bradley-Terry refits of a
-3-member ensemble) up to the largest milestone. At each milestone it records the Spearman
+3-member ensemble reading ``--inputs``, by default the step events of
+:data:`trainer.preference.segments.EVENT_FEATURES`, linear output, standardised inputs) up to the largest milestone. At each milestone it records the Spearman
 correlation of the learnt return with the ground-truth score on the test segments, the
 collision AUC and the accuracy on random test pairs; the env's own Eq. 1 return of the test
 segments is measured the same way as a reference (``env_reward_*``). Both methods of a seed share the pool,
@@ -71,15 +72,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--humans", type=int, default=5)
     p.add_argument("--methods", default="disagreement,uniform")
     p.add_argument(
-        "--events",
-        action="store_true",
-        help="append the step events (collision, goal, min distance) to the model's input",
+        "--inputs",
+        choices=("events", "observation+events", "observation"),
+        default="events",
+        help="the reward model's inputs (fapl train --reward-inputs; segments.INPUTS)",
     )
     p.add_argument(
         "--output",
         choices=("tanh", "linear"),
-        default="tanh",
-        help="the reward model's output (tanh: PEBBLE's, rewards in (-1, 1))",
+        default="linear",
+        help="the reward model's output (fapl train --reward-output; tanh: PEBBLE's)",
+    )
+    p.add_argument(
+        "--no-normalise",
+        action="store_true",
+        help="do not standardise the model's inputs at the first fit (FitConfig.normalise)",
     )
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: share the cores)")
     p.add_argument("--out", help="also write the JSON here")
@@ -104,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     milestones = [int(m) for m in str(cfg["milestones"]).split(",")]
     methods = args.methods.split(",")
-    fit = FitConfig(max_epochs=cfg["max_epochs"], min_epochs=5, patience=10)
+    fit = FitConfig(
+        max_epochs=cfg["max_epochs"], min_epochs=5, patience=10, normalise=not args.no_normalise
+    )
     started = time.perf_counter()
     load_start = os.getloadavg()[0]
     runs = []
@@ -140,9 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                 scores, [SyntheticRater("oracle")], np.random.default_rng([seed, 3])
             )
             points = reward_learning_curve(
-                pool.features(events=args.events),
+                pool.features(inputs=args.inputs),
                 [s.segment_id for s in pool.segments],
-                test.features(events=args.events),
+                test.features(inputs=args.inputs),
                 test_scores,
                 test.collided,
                 source,
@@ -199,7 +208,9 @@ def main(argv: list[str] | None = None) -> int:
             "humans": args.humans,
             "methods": methods,
             "threads": args.threads,
-            "events": args.events,
+            "inputs": args.inputs,
+            "output": args.output,
+            "normalise": not args.no_normalise,
         },
         "spearman_labels": milestones,
         **{f"spearman_{m}": summary[m]["spearman"]["mean"] for m in methods},

@@ -34,6 +34,10 @@ REWARDS = ("handcrafted", "entropy", "learnt")
 ALGOS = ("sac", "fapl", "apl")
 #: ``--selection`` choices (trainer.preference.selection).
 SELECTIONS = ("uniform", "disagreement", "entropy")
+#: ``--reward-inputs`` choices: what the reward model reads of a step (docs/preference.md).
+REWARD_INPUTS = ("events", "observation+events", "observation")
+#: ``--reward-output`` choices: the reward model's output layer.
+REWARD_OUTPUTS = ("linear", "tanh")
 #: ``--rater`` choices: the in-process synthetic rater (trainer.preference.synthetic), or
 #: the labelling service -- people, or ``fapl rate`` -- through its HTTP API
 #: (trainer.preference.service).
@@ -268,6 +272,19 @@ class TrainConfig:
     """Hidden width of each of the reward model's 3 hidden layers (the paper: 256)."""
     reward_epochs: int = field(default=50, metadata=flag("most epochs per refit", PREFERENCE))
     """Most epochs of each warm-started refit (early stopping on held-out judgements)."""
+    reward_inputs: str = field(
+        default="events",
+        metadata=flag("reward model inputs: events | observation+events | observation", PREFERENCE),
+    )
+    """What the reward model reads of a step besides the action: "events" (what a replay
+    shows of the step, from the buffer row: collision, goal, closest distance to any human,
+    intrusion into the comfort margin, speed towards the goal, speed change;
+    ``segments.EVENT_FEATURES``), "observation+events" (the flat observation, masked to the
+    field of view, and those) or "observation" (the flat observation only)."""
+    reward_output: str = field(
+        default="linear", metadata=flag("reward model output: linear | tanh", PREFERENCE)
+    )
+    """The reward model's output: "linear" or "tanh" (PEBBLE's, rewards in (-1, 1))."""
     heldout_segments: int = field(
         default=20,
         metadata=flag(
@@ -367,6 +384,8 @@ class TrainConfig:
             ("preset", PRESETS),
             ("selection", SELECTIONS),
             ("rater", RATERS),
+            ("reward_inputs", REWARD_INPUTS),
+            ("reward_output", REWARD_OUTPUTS),
         ):
             if getattr(self, name) not in choices:
                 raise fail(name, f"one of {list(choices)}")

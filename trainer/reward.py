@@ -9,7 +9,7 @@ which a reward is passed around:
   in bulk. Implemented by the hand-crafted reward over the stored events
   (:func:`trainer.buffers.handcrafted_reward`, :func:`~trainer.buffers.crowdnav_reward`)
   and by the learnt one (:meth:`trainer.reward_model.RewardEnsemble.as_reward_fn`,
-  :func:`trainer.preference.learn.event_reward_fn`). The entropy reward is no row reward:
+  :func:`trainer.preference.learn.inputs_reward_fn`). The entropy reward is no row reward:
   a state's entropy depends on the other states of the buffer at the time of the update,
   so it is computed per minibatch and never stored.
 - :class:`Reward`, a *training* reward: the object :func:`trainer.train.train` drives for

@@ -15,6 +15,7 @@ from trainer.checkpoint import load_checkpoint
 from trainer.config import TrainConfig
 from trainer.logging import read_metrics
 from trainer.preference.loop import PreferenceReward
+from trainer.preference.segments import input_rows
 from trainer.train import train
 
 
@@ -66,6 +67,13 @@ def _reward(run_dir) -> PreferenceReward:
     return r
 
 
+def _model_inputs(cfg: TrainConfig, eb: dict, rows: np.ndarray) -> np.ndarray:
+    """The reward model's input of buffer rows: what ``reward_inputs`` reads, then the action."""
+    ev = [eb[k][rows] for k in ("collision", "goal", "min_distance")]
+    x = input_rows(cfg.reward_inputs, eb["obs"][rows], eb["actions"][rows], *ev)
+    return np.concatenate([x, eb["actions"][rows]], axis=1)
+
+
 def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
     cfg = tiny(tmp_path, "fapl", "fapl")
     result = train(cfg)
@@ -84,15 +92,15 @@ def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
     assert reward.phase == "learn" and reward.labels_used == 30 and reward.rounds == 3
     assert reward.source.cursor == len(reward.judgements) == 30
     # every row holds the learnt reward of the final model (relabelled or labelled on arrival)
-    expect = reward.model.predict(eb["obs"], eb["actions"])
+    every = np.arange(len(eb["obs"]))
+    expect = reward.model.predict(_model_inputs(cfg, eb, every)[:, :-2], eb["actions"])
     np.testing.assert_allclose(eb["rewards"], expect, atol=1e-5)
     # the labelled segments' inputs are the buffer rows of their episode
     seg_id = reward.lab_ids[0]
     episode, start = (int(x) for x in seg_id[2:].split("."))
     rows = np.flatnonzero(eb["episode"] == episode)
     rows = rows[np.argsort(eb["step"][rows])][start : start + cfg.segment_length]
-    feats = np.concatenate([eb["obs"][rows], eb["actions"][rows]], axis=1)
-    np.testing.assert_array_equal(reward.lab_feats[0], feats)
+    np.testing.assert_array_equal(reward.lab_feats[0], _model_inputs(cfg, eb, rows))
     # the demonstrations' segments stay candidates, their inputs the demonstrations' rows
     assert reward.recorder.fixed
     for seg in reward.recorder.fixed:
@@ -100,8 +108,7 @@ def test_a_tiny_fapl_run_explores_then_learns_the_reward_from_labels(tmp_path):
         rows = np.flatnonzero(eb["episode"] == episode)
         assert (eb["source"][rows] == Source.EXPERT).all()
         rows = rows[np.argsort(eb["step"][rows])][start : start + cfg.segment_length]
-        feats = np.concatenate([eb["obs"][rows], eb["actions"][rows]], axis=1)
-        np.testing.assert_array_equal(seg.features, feats)
+        np.testing.assert_array_equal(seg.features, _model_inputs(cfg, eb, rows))
     assert result.num_updates > 0
     import json
 
@@ -126,7 +133,7 @@ def test_a_tiny_apl_run_starts_from_a_random_policy_and_waits_for_the_first_fit(
 
 def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
     whole = train(tiny(tmp_path, "whole", "fapl"))
-    first = train(tiny(tmp_path, "split", "fapl", episodes=8))
+    first = train(tiny(tmp_path, "split", "fapl", episodes=7))
     assert first.episodes < whole.episodes
     mid = _reward(tmp_path / "split")
     assert mid.phase == "learn" and 0 < mid.labels_used < 30  # stopped between rounds
@@ -165,6 +172,8 @@ def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
         ({"algo": "fapl", "rater_tie": math.nan}, "rater_tie"),
         ({"algo": "apl", "heldout_segments": -1}, "heldout_segments"),
         ({"algo": "apl", "reward_epochs": 0}, "reward_epochs"),
+        ({"algo": "fapl", "reward_inputs": "pixels"}, "reward_inputs"),
+        ({"algo": "fapl", "reward_output": "relu"}, "reward_output"),
     ],
 )
 def test_preference_config_is_validated(changes, field):

@@ -14,7 +14,7 @@ from trainer.buffers import ReplayBatch, ReplayBuffer, Source, crowdnav_reward, 
 from trainer.config import TrainConfig
 from trainer.hybrid import EntropyReward, HandcraftedReward
 from trainer.obs import ObsSpec
-from trainer.preference.learn import event_reward_fn
+from trainer.preference.learn import inputs_reward_fn
 from trainer.preference.loop import PreferenceReward
 from trainer.preference.segments import EVENT_FEATURES
 from trainer.reward import Events, Reward, RewardFn
@@ -78,7 +78,7 @@ def _learnt() -> PreferenceReward:
     reward = PreferenceReward(cfg, SPEC, make_config("fapl").fov)
     # one refit on 4 judged pairs of 3-step segments, as a preference round does
     rng = np.random.default_rng(1)
-    features = rng.normal(size=(6, 3, SPEC.dim + 2)).astype(np.float32)
+    features = rng.normal(size=(6, 3, reward.model.obs_dim + 2)).astype(np.float32)
     pairs = np.array([[0, 1], [2, 3], [4, 5], [1, 2]])
     reward.learner.fit(features, pairs, np.array([1.0, 0.0, 0.5, 1.0]), rng)
     reward.fitted = True
@@ -129,7 +129,12 @@ ROW_REWARDS = {
     "handcrafted": lambda: handcrafted_reward(make_config("fapl", humans=SPEC.num_humans)),
     "crowdnav": lambda: crowdnav_reward(make_config("crowdnav", humans=SPEC.num_humans)),
     "learnt": lambda: _ensemble().as_reward_fn(),
-    "learnt, with events": lambda: event_reward_fn(_ensemble(len(EVENT_FEATURES))),
+    "learnt, with events": lambda: inputs_reward_fn(
+        _ensemble(len(EVENT_FEATURES)), "observation+events"
+    ),
+    "learnt, events only": lambda: inputs_reward_fn(
+        RewardEnsemble(len(EVENT_FEATURES), 2, members=2, hidden=8, seed=0), "events"
+    ),
 }
 
 

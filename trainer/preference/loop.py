@@ -72,11 +72,11 @@ from trainer.buffers import ReplayBatch, ReplayBuffer, Source, sample_union
 from trainer.hybrid import Destination, EntropyReward, destination
 from trainer.obs import ObsSpec
 from trainer.preference.aggregate import aggregate
-from trainer.preference.learn import FitConfig, RewardLearner, segment_returns
+from trainer.preference.learn import FitConfig, RewardLearner, inputs_reward_fn, segment_returns
 from trainer.preference.metrics import collision_auc, label_accuracy, spearman
 from trainer.preference.raters import RaterKnobs, SyntheticRater
 from trainer.preference.score import step_scores
-from trainer.preference.segments import cut_windows
+from trainer.preference.segments import cut_windows, input_rows, input_width
 from trainer.preference.selection import pair_probabilities, select_pairs
 from trainer.preference.source import Judgement, Pair
 from trainer.preference.synthetic import SyntheticSource
@@ -121,8 +121,10 @@ class SegmentRecorder:
         *,
         keep_records: bool = False,
         prefix: str = "",
+        inputs: str = "observation",
     ) -> None:
         self.length = length
+        self.inputs = inputs  # what the model reads of a step (TrainConfig.reward_inputs)
         self.fov = fov
         self.keep_records = keep_records
         self.prefix = prefix
@@ -176,9 +178,18 @@ class SegmentRecorder:
         for start in cut_windows(len(steps), self.length):
             window = steps[start : start + self.length]
             records = [records_of_step(st, i, a[i], r[i], inf) for st, a, r, inf, _, _ in window]
-            features = np.concatenate(
-                [np.stack([w[4] for w in window]), np.stack([w[5] for w in window])], axis=1
+            obs = np.stack([w[4] for w in window])
+            actions = np.stack([w[5] for w in window])
+            info = [w[3] for w in window]
+            rows = input_rows(
+                self.inputs,
+                obs,
+                actions,
+                np.array([inf["collision"][i] for inf in info]),
+                np.array([inf["goal"][i] for inf in info]),
+                np.array([inf["min_distance"][i] for inf in info]),
             )
+            features = np.concatenate([rows, actions], axis=1)
             self.pool.append(self._segment(episode, start, records, features, self.phase))
             self.cut += 1
 
@@ -271,8 +282,14 @@ class PreferenceReward:
             if cfg.algo == "fapl"
             else None
         )
+        self.inputs = cfg.reward_inputs
         self.model = RewardEnsemble(
-            spec.dim, 2, members=cfg.reward_members, hidden=cfg.reward_hidden, seed=seeds["model"]
+            input_width(self.inputs, spec.dim),
+            2,
+            members=cfg.reward_members,
+            hidden=cfg.reward_hidden,
+            output=cfg.reward_output,
+            seed=seeds["model"],
         )
         epochs = cfg.reward_epochs
         self.learner = RewardLearner(
@@ -304,6 +321,7 @@ class PreferenceReward:
             fov,
             keep_records=service,
             prefix=f"run{cfg.service_run}." if service else "",
+            inputs=self.inputs,
         )
         if self.phase == "explore":
             self.recorder.phase = "exploration"
@@ -356,7 +374,10 @@ class PreferenceReward:
 
         for k, demo in enumerate(demos):
             tr = to_transitions([demo], self.spec)
-            features = np.concatenate([tr.obs, tr.actions], axis=1)
+            rows = input_rows(
+                self.inputs, tr.obs, tr.actions, tr.collision, tr.goal, tr.min_distance
+            )
+            features = np.concatenate([rows, tr.actions], axis=1)
             self.recorder.add_episode(k, demo.steps, features)
 
     def label(
@@ -364,7 +385,10 @@ class PreferenceReward:
     ) -> np.ndarray | None:
         if self.phase == "explore" or not self.fitted:
             return None
-        return self.model.predict(obs, actions)
+        rows = input_rows(
+            self.inputs, obs, actions, events["collision"], events["goal"], events["min_distance"]
+        )
+        return self.model.predict(rows, actions)
 
     def sample(
         self, buffers: Sequence[ReplayBuffer], batch_size: int, rng: np.random.Generator
@@ -405,7 +429,7 @@ class PreferenceReward:
             tp = np.stack([rng.permutation(len(s))[:2] for _ in range(1000)])
             gt = scores[tp[:, 0]] - scores[tp[:, 1]]
             self._heldout = {
-                "features": s.features(),
+                "features": s.features(inputs=self.inputs),
                 "scores": scores,
                 "collided": s.collided,
                 "pairs": tp[gt != 0],
@@ -626,7 +650,7 @@ class PreferenceReward:
         )
         self.fitted = True
         t1 = time.perf_counter()
-        fn = self.model.as_reward_fn()
+        fn = inputs_reward_fn(self.model, self.inputs)
         rows = sum(buf.relabel(fn) for buf in buffers if len(buf))
         relabel_s = time.perf_counter() - t1
         self.relabel_seconds += relabel_s
