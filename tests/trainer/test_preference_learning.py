@@ -38,11 +38,17 @@ def one_thread():
     torch.set_num_threads(before)
 
 
+def _sets(seed: int, pool_n: int, test_n: int) -> dict:
+    return {
+        "pool": rollout_segments(pool_n, np.random.default_rng([seed, 1]), run="pool"),
+        "test": rollout_segments(test_n, np.random.default_rng([seed, 2]), run="test"),
+    }
+
+
 def _curve(
-    seed: int, pool_n: int, test_n: int, method: str, milestones: list[int], **kw
+    seed: int, sets: dict, method: str, milestones: list[int], **kw
 ) -> tuple[list[CurvePoint], dict]:
-    pool = rollout_segments(pool_n, np.random.default_rng([seed, 1]), run="pool")
-    test = rollout_segments(test_n, np.random.default_rng([seed, 2]), run="test")
+    pool, test = sets["pool"], sets["test"]
     scores = {s.segment_id: segment_scores(s) for s in pool.segments}
     truth = np.array([segment_scores(s).sum() for s in test.segments])
     source = SyntheticSource(scores, [SyntheticRater("oracle")], np.random.default_rng([seed, 3]))
@@ -72,8 +78,7 @@ FAST_SPEARMAN = 0.75
 def test_learnt_return_ranks_unseen_segments_like_the_ground_truth(seed, one_thread):
     (point,), sets = _curve(
         seed,
-        30,
-        20,
+        _sets(seed, 30, 20),
         "uniform",
         [200],
         per_round=100,
@@ -103,8 +108,9 @@ def test_reward_learning_reaches_the_issue_targets_over_three_seeds(one_thread):
     fit = FitConfig(max_epochs=40, min_epochs=5, patience=10)
     got: dict[str, list[list[CurvePoint]]] = {"disagreement": [], "uniform": []}
     for seed in (0, 1, 2):
+        sets = _sets(seed, 120, 60)  # both methods label the same pool
         for method in got:
-            points, _ = _curve(seed, 120, 60, method, [300, 500], per_round=50, fit_config=fit)
+            points, _ = _curve(seed, sets, method, [300, 500], per_round=50, fit_config=fit)
             got[method].append(points)
     rho = {m: np.array([[p.spearman for p in pts] for pts in r]) for m, r in got.items()}
     auc = np.array([[p.collision_auc for p in pts] for pts in got["disagreement"]])
