@@ -54,7 +54,7 @@ $(CHROMIUM):
 # workers as they go; tests marked `long` start first (tests/conftest.py).
 TEST_JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 test: $(STAMP) $(NODE_STAMP) $(CHROMIUM)
-	$(PY) -m pytest -m "not slow" -q -n $(TEST_JOBS) --dist worksteal
+	$(PY) -m pytest -m "not slow" -q -n $(TEST_JOBS) --dist worksteal --durations=25
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow -q

@@ -128,7 +128,7 @@ def test_lease_expiry_over_http(make_api, clock):
 
 
 def _call(client, route: APIRoute, headers: dict) -> int:
-    path = V + route.path
+    path = V + route.path_format  # {segment_id}, not {segment_id:path}
     for name in route.param_convertors:
         path = path.replace("{" + name + "}", "1")
     method = sorted(route.methods)[0]
@@ -147,7 +147,7 @@ def _api_routes(app) -> list[APIRoute]:
         if path.startswith(V)
         for method in ops
     }
-    assert {(m, V + r.path) for r in routes for m in r.methods} == published
+    assert {(m, V + r.path_format) for r in routes for m in r.methods} == published
     return routes
 
 

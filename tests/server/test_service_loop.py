@@ -66,6 +66,9 @@ def _run_judgements(c, run_id):
         cursor = page["next_cursor"]
 
 
+@pytest.mark.parametrize(
+    "db_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
+)  # SQLite: test_make_run's --synthetic run labels a demo FAPL job through the service
 def test_a_fapl_job_learns_from_the_services_raters(service, tmp_path):
     s, c, token_file = service
     store_dir = tmp_path / "store"  # fapl_serve's --store

@@ -49,6 +49,9 @@ def wait_for(client, job_id, statuses, timeout=180):
     raise AssertionError(f"job {job_id} never became {statuses}: {job}")
 
 
+@pytest.mark.parametrize(
+    "db_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
+)  # SQLite: fapl run's local worker runs the demo job in test_make_run
 def test_a_worker_runs_a_queued_job_to_done_and_fails_a_bad_one(service, tmp_path):
     s, c, token_file = service
     good = c.post(f"{V}/jobs", json={"kind": "sac", "config": TINY}).json()
@@ -147,6 +150,7 @@ def test_the_launch_forms_defaults_make_a_config_a_worker_accepts(rater):
         assert cfg.algo == kind
 
 
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # leases on both: test_job_leases
 def test_cancel_stops_the_training_child(service, tmp_path):
     s, c, token_file = service
     long = {**TINY, "episodes": 100_000, "eval_every": 0}
