@@ -225,8 +225,17 @@ def test_bad_input_gets_a_clear_message_and_nothing_wrong_is_stored(
     assert stale not in stored(service)
     # A double keypress: one answer, for the pair that was watched.
     time.sleep(MIN_WATCH_SECONDS + 0.05)
-    page.keyboard.press("1")
-    page.keyboard.press("1")
+    # Both presses in one task of the page: two playwright presses can reach the UI far
+    # apart when software WebGL keeps a busy page's thread (the second, 0.3 s after the
+    # next pair showed, would be a rater's answer to it).
+    page.evaluate(
+        """() => { for (let i = 0; i < 2; i++) {
+            for (const type of ["keydown", "keyup"]) {
+                document.documentElement.dispatchEvent(new KeyboardEvent(type,
+                    {key: "1", code: "Digit1", keyCode: 49, which: 49, bubbles: true}));
+            }
+        } }"""
+    )
     nxt = wait_pair(page, not_id=after_stale)
     page.wait_for_timeout(300)
     got = stored(service)
