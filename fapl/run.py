@@ -348,16 +348,17 @@ def _run(args: argparse.Namespace) -> int:
     if args.no_serve:
         _say(f"ready; serve with: {fapl} " + " ".join(serve))
         return 0
+    # A port of our own choosing when asked for any: the worker, the raters and the UI need it.
+    api_port = args.api_port or _free_port(args.host)
+    serve[serve.index("--api-port") + 1] = str(api_port)
     if args.no_ui:
-        api_port = args.api_port or _free_port(args.host)
-        serve[serve.index("--api-port") + 1] = str(api_port)
         with _worker_and_raters(args, f"http://{args.host}:{api_port}", token_file):
             _say(
                 f"serving; open http://{args.host}:{api_port}/ (API docs at /docs, the admin "
                 f"token in {token_file}); Ctrl-C stops"
             )
             return fapl_main(serve)
-    return _serve_with_ui(args, serve, db_url, token_file, root / "rater-token")
+    return _serve_with_ui(args, serve, api_port, db_url, token_file, root / "rater-token")
 
 
 def _queue_demo_job(db, admin_id: int, args: argparse.Namespace) -> int:
@@ -494,14 +495,15 @@ class LocalWorker:
         self._thread.join(timeout=5)
 
 
-def _serve_with_ui(args, serve: list[str], db_url: str, admin_file: Path, rater_file: Path) -> int:
-    """Start the web UI in this process (its own threads), then serve the API here."""
+def _serve_with_ui(
+    args, serve: list[str], api_port: int, db_url: str, admin_file: Path, rater_file: Path
+) -> int:
+    """Start the web UI in this process (its own threads), then serve the API here (on
+    ``api_port``, which ``serve`` already names)."""
     from fapl.cli import main as fapl_main
     from web.app import WebApp
 
-    api_port = args.api_port or _free_port(args.host)
     ui_port = args.ui_port if args.ui_port is not None else (8001 if args.api_port else 0)
-    serve[serve.index("--api-port") + 1] = str(api_port)
     rater = _rater_token(db_url, rater_file)
     try:
         ui = WebApp(f"http://{args.host}:{api_port}", host=args.host, port=ui_port)
