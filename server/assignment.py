@@ -284,17 +284,19 @@ _CLAIM = {
 }
 
 
-def _sql_gold_turn() -> ColumnElement:
-    """:func:`is_gold_turn` of the rater's next assignment at rate :p_rate, in SQL (the same
-    float arithmetic): whether the claim sent with the rater-state statement, before the
-    rater's count is known here, should look for a gold pair."""
-    n = select(func.count(Assignment.id)).where(Assignment.rater_id == _RATER).scalar_subquery()
+def sql_gold_turn(n: ColumnElement) -> ColumnElement:
+    """:func:`is_gold_turn` of assignment ``n + 1`` at rate :p_rate, in SQL with the same
+    float arithmetic (``n``: the assignments the rater already has)."""
     rate, eps = bindparam("p_rate", type_=Float()), literal(1e-9, Float())
     return func.floor((n + 1) * rate + eps) > func.floor(n * rate + eps)
 
 
-# The claim of the kind the rater's turn asks for: sent together with _PG_RATER_STATE.
-_PG_CLAIM_TURN = Prepared(_CLAIM_ANY.where(Query.is_gold == _sql_gold_turn(), *_PG_CLAIM_RULES))
+# The claim of the kind the rater's turn asks for: sent together with _PG_RATER_STATE, before
+# the rater's count is known here, so the count is the statement's own subquery.
+_ASSIGNED = select(func.count(Assignment.id)).where(Assignment.rater_id == _RATER)
+_PG_CLAIM_TURN = Prepared(
+    _CLAIM_ANY.where(Query.is_gold == sql_gold_turn(_ASSIGNED.scalar_subquery()), *_PG_CLAIM_RULES)
+)
 
 _USED = Prepared(
     select(judgement_count(Query.id) + live_lease_count(Query.id, _NOW)).where(Query.id == _QUERY)

@@ -153,6 +153,22 @@ def test_gold_turns_hit_the_rate_exactly(rate):
         assert sum(turns[:n]) == math.floor(n * rate + 1e-9)
 
 
+@pytest.mark.parametrize("rate", [0.0, 0.05, 0.1, 0.25, 0.29, 1 / 3, 0.5, 0.57, 0.9, 1.0])
+def test_the_sql_gold_turn_is_is_gold_turn(database, rate):
+    """PostgreSQL's claim asks for gold in SQL before the rater's count reaches Python: the
+    database's float arithmetic must give the same turns (a mismatch costs a round trip)."""
+    from sqlalchemy import Integer, literal
+
+    base = select(literal(0, Integer()).label("n")).cte("counts", recursive=True)
+    counts = base.union_all(select(base.c.n + 1).where(base.c.n < 299))
+    with database.read() as s:
+        rows = s.execute(
+            select(counts.c.n, assignment.sql_gold_turn(counts.c.n)).order_by(counts.c.n),
+            {"p_rate": rate},
+        ).all()
+    assert [bool(turn) for _, turn in rows] == [is_gold_turn(k + 1, rate) for k in range(300)]
+
+
 def test_display_order_is_stable_per_rater_and_balanced():
     orders = [display_order_for(q, r) for q in range(1, 201) for r in range(1, 11)]
     assert orders == [display_order_for(q, r) for q in range(1, 201) for r in range(1, 11)]
