@@ -69,8 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     if not args.verbose:
-        # Alembic narrates every migration step at INFO; the commands say what they did.
-        logging.getLogger("alembic").setLevel(logging.WARNING)
+        # Alembic narrates every migration step at INFO, httpx every request the API client
+        # sends (fapl rate: a line per rater it creates); the commands say what they did.
+        for name in ("alembic", "httpx"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     if not getattr(args, "handler", None):
         parser.print_help()
         return 2
