@@ -7,7 +7,10 @@ running and answers 503 ``database_unavailable`` ("the database is unavailable; 
 instead of 500; the raters and the worker wait. Started again, the service recovers by
 itself (its pool checks connections before use) and the raters finish: every judgement a
 rater was told is stored is stored exactly once, every pair has its K judgements, no lease
-is left behind, and the worker, which never gave up, runs the job queued afterwards.
+is left behind. A training job the worker was running when the database went away trains
+on through it: its heartbeats fail and are sent again, and once the database is back they
+reach the service again (the cancel sent then stops it at its next beat). The worker, which
+never gave up, then runs the job queued afterwards.
 """
 
 from __future__ import annotations
@@ -32,6 +35,20 @@ from server.db.models import Assignment, Query
 PAIRS, K, RATERS = 30, 2, 2
 V = "/api/v1"
 OUTAGE_S = 2.0
+# A SAC job that trains for as long as the test needs (it is cancelled).
+LONG_JOB = {
+    "humans": 2,
+    "episodes": 100_000,
+    "num_envs": 2,
+    "demos": 2,
+    "learning_starts": 0,
+    "buffer_capacity": 5_000,
+    "batch_size": 32,
+    "updates_per_step": 0.25,
+    "eval_every": 0,
+    "tensorboard": False,
+    "sac": {"hidden_sizes": [32, 32]},
+}
 
 
 def _wait(predicate, timeout: float, what: str) -> None:
@@ -52,7 +69,8 @@ def test_postgresql_stopped_during_labelling_loses_nothing(private_postgres, tmp
         probe = {"Authorization": f"Bearer {api.create_rater('probe').token}"}
         worker = subprocess.Popen(
             [sys.executable, "-m", "fapl", "worker", "--url", s.base_url, "--token-file",
-             str(token_file), "--runs-dir", str(tmp_path / "runs"), "--poll", "0.3"],
+             str(token_file), "--runs-dir", str(tmp_path / "runs"), "--poll", "0.3",
+             "--heartbeat", "0.5"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
         )  # fmt: skip
         raters = subprocess.Popen(
@@ -64,6 +82,10 @@ def test_postgresql_stopped_during_labelling_loses_nothing(private_postgres, tmp
         worker_lines = Lines(worker)
         try:
             worker_lines.wait_for("polling", 60)  # it asks for jobs through the outage
+            # A training job that runs through the outage (cancelled afterwards).
+            training = api.create_job("sac", LONG_JOB)
+            _wait(lambda: api.get_job(training.id).status == "running", 60, "the job to run")
+            worker_lines.wait_for(f"[job {training.id}]", 60)  # its child trains
             # Mid-labelling: some judgements stored, most still to come.
             _wait(lambda: len(api.judgements()[0]) >= 6, 60, "the raters to start labelling")
             db = Database(pg.url)
@@ -94,6 +116,7 @@ def test_postgresql_stopped_during_labelling_loses_nothing(private_postgres, tmp
                 time.sleep(OUTAGE_S)  # the raters and the worker keep asking meanwhile
                 assert c.post(f"{V}/pairs/next", headers=probe).status_code == 503
             assert raters.poll() is None and worker.poll() is None  # nobody gave up
+            worker_lines.wait_for(f"job {training.id}: heartbeat failed", 30)
 
             pg.start()
             _wait(lambda: _ready(s.base_url), 30, "the service to be ready again")
@@ -120,6 +143,12 @@ def test_postgresql_stopped_during_labelling_loses_nothing(private_postgres, tmp
             finally:
                 db.dispose()
             assert leased == [] and statuses == {"closed": PAIRS}
+
+            # The job trained on and its beats reach the service again: a cancel now is
+            # heard at the next beat, and the child checkpoints and stops.
+            assert api.get_job(training.id).status == "running"
+            api.cancel_job(training.id)
+            worker_lines.wait_for(f"job {training.id}: cancelled", 60)
 
             # The worker waited through the outage and claims what is queued now.
             # (A kind it does not run: refused at once, no training needed.)
