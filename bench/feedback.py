@@ -8,8 +8,9 @@ different generators), scores them with the ground-truth social score
 (:mod:`trainer.preference.score`), and for each selection method runs active reward learning
 (:func:`trainer.preference.curve.reward_learning_curve`: rounds of ``--per-round`` queries,
 the first uniform, a deterministic synthetic rater, warm-started Bradley-Terry refits of a
-3-member ensemble reading ``--inputs``, by default the step events of
-:data:`trainer.preference.segments.EVENT_FEATURES`, linear output, standardised inputs) up to the largest milestone. At each milestone it records the Spearman
+3-member ensemble reading ``--inputs``, by default ``fapl train``'s: the flat observation
+and the step events of :data:`trainer.preference.segments.EVENT_FEATURES`, linear output,
+standardised inputs) up to the largest milestone. At each milestone it records the Spearman
 correlation of the learnt return with the ground-truth score on the test segments, the
 collision AUC and the accuracy on random test pairs; the env's own Eq. 1 return of the test
 segments is measured the same way as a reference (``env_reward_*``). Both methods of a seed share the pool,
@@ -36,6 +37,8 @@ from datetime import UTC, datetime
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from trainer.config import REWARD_INPUTS, TrainConfig  # noqa: E402
 
 BUDGETS = {
     "small": dict(
@@ -73,9 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", default="disagreement,uniform")
     p.add_argument(
         "--inputs",
-        choices=("events", "observation+events", "observation"),
-        default="events",
-        help="the reward model's inputs (fapl train --reward-inputs; segments.INPUTS)",
+        choices=REWARD_INPUTS,
+        default=TrainConfig.reward_inputs,
+        help="the reward model's inputs (fapl train --reward-inputs; default: its default)",
     )
     p.add_argument(
         "--output",

@@ -273,14 +273,15 @@ class TrainConfig:
     reward_epochs: int = field(default=50, metadata=flag("most epochs per refit", PREFERENCE))
     """Most epochs of each warm-started refit (early stopping on held-out judgements)."""
     reward_inputs: str = field(
-        default="events",
+        default="observation+events",
         metadata=flag("reward model inputs: events | observation+events | observation", PREFERENCE),
     )
     """What the reward model reads of a step besides the action: "events" (what a replay
     shows of the step, from the buffer row: collision, goal, closest distance to any human,
     intrusion into the comfort margin, speed towards the goal, speed change;
     ``segments.EVENT_FEATURES``), "observation+events" (the flat observation, masked to the
-    field of view, and those) or "observation" (the flat observation only)."""
+    field of view, and those: the default, so people's judgements may depend on more than
+    the six events) or "observation" (the flat observation only)."""
     reward_output: str = field(
         default="linear", metadata=flag("reward model output: linear | tanh", PREFERENCE)
     )

@@ -380,14 +380,16 @@ def test_metrics():
     assert collision_auc(np.array([1.0, 1.0]), np.array([0, 1], bool)) == 0.5
 
 
-def test_learner_standardises_the_inputs_once_leaving_event_columns_alone():
+def test_learner_standardises_the_inputs_once_events_too_constant_columns_alone():
     feats, true, pairs, prefs = _toy()
     feats = feats * np.array([1.0, 5.0, 0.01, 1.0], dtype=np.float32) + 3.0
-    feats[:, :, 2] = (feats[:, :, 2] > 3.0).astype(np.float32)  # a 0/1 column: an event
+    feats[:, :, 1] = (feats[:, :, 1] > 3.0).astype(np.float32)  # a 0/1 column: an event
+    feats[:, :, 2] = 7.0  # a constant column: nothing to scale by
     model = RewardEnsemble(2, 2, members=2, hidden=8, seed=0)
     learner = RewardLearner(model, FitConfig(max_epochs=3, min_epochs=0, min_val=1000))
     learner.fit(feats, pairs, prefs, np.random.default_rng(0))
     rows = feats[np.unique(pairs)].reshape(-1, 4).astype(np.float64)
+    assert 0 < rows[:, 1].mean() < 1  # the event column has both values
     np.testing.assert_allclose(
         model.input_shift.numpy(), [*rows.mean(0)[:2], 0.0, rows[:, 3].mean()], rtol=1e-5
     )

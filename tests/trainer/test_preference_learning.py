@@ -3,9 +3,9 @@
 A deterministic synthetic rater labels pairs of 35-step segments rolled out by the mixed
 behaviours (:func:`trainer.preference.segments.rollout_segments`); a 3-member ensemble
 (3 x 64 hidden units: ``bench/feedback.py``'s small budget; the paper's 3 x 256 is
-``fapl train``'s default) reading the step's events (``TrainConfig.reward_inputs``
-"events", linear output, inputs standardised at the first fit: the defaults) is fitted in
-rounds. On unseen segments the learnt return must rank them like the ground-truth score.
+``fapl train``'s default) reading ``fapl train``'s default inputs
+(``TrainConfig.reward_inputs``: the observation and the step's events; linear output,
+inputs standardised at the first fit: the defaults) is fitted in rounds. On unseen segments the learnt return must rank them like the ground-truth score.
 
 - the fast variant (default suite): 200 labels, 2 uniform rounds, 2 seeds;
 - the slow one (``-m slow``): the issue's targets over 3 seeds, the benchmark's pool:
@@ -19,14 +19,17 @@ import numpy as np
 import pytest
 import torch
 
+from trainer.config import TrainConfig
 from trainer.preference.curve import CurvePoint, reward_learning_curve
 from trainer.preference.learn import FitConfig, segment_returns
 from trainer.preference.metrics import spearman
 from trainer.preference.raters import SyntheticRater
 from trainer.preference.score import segment_scores
-from trainer.preference.segments import EVENT_FEATURES, rollout_segments
+from trainer.preference.segments import rollout_segments
 from trainer.preference.synthetic import SyntheticSource
 from trainer.reward_model import RewardEnsemble
+
+INPUTS = TrainConfig.reward_inputs  # what the model reads of a step: the default
 
 
 @pytest.fixture
@@ -53,9 +56,9 @@ def _curve(
     truth = np.array([segment_scores(s).sum() for s in test.segments])
     source = SyntheticSource(scores, [SyntheticRater("oracle")], np.random.default_rng([seed, 3]))
     points = reward_learning_curve(
-        pool.features(inputs="events"),
+        pool.features(inputs=INPUTS),
         [s.segment_id for s in pool.segments],
-        test.features(inputs="events"),
+        test.features(inputs=INPUTS),
         truth,
         test.collided,
         source,
@@ -86,10 +89,10 @@ def test_learnt_return_ranks_unseen_segments_like_the_ground_truth(seed, one_thr
     )
     test, truth = sets["test"], sets["truth"]
     env_reward = spearman(np.array([s.meta.stats.ret for s in test.segments]), truth)
+    feats = test.features(inputs=INPUTS)
     untrained = spearman(
         segment_returns(
-            RewardEnsemble(len(EVENT_FEATURES), 2, hidden=64, output="linear", seed=seed),
-            test.features(inputs="events"),
+            RewardEnsemble(feats.shape[-1] - 2, 2, hidden=64, output="linear", seed=seed), feats
         ),
         truth,
     )

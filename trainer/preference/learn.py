@@ -181,11 +181,13 @@ class RewardLearner:
         self.is_val = np.asarray(state["is_val"], dtype=bool).copy()
 
     def _set_normalisation(self, features: np.ndarray) -> None:
-        """Standardise the inputs by the rows of the first fit's labelled segments; columns
-        that are (nearly) constant there, and 0/1 columns (events), are left as they are."""
+        """Standardise the inputs by the rows of the first fit's labelled segments, the 0/1
+        event columns too (a rare collision step becomes many standard deviations: measured
+        better for every input set, docs/preference.md); columns that are (nearly) constant
+        there are left as they are."""
         rows = features.reshape(-1, features.shape[-1]).astype(np.float64)
         shift, scale = rows.mean(axis=0), rows.std(axis=0)
-        keep = (scale < 1e-6) | np.all((rows == 0) | (rows == 1), axis=0)
+        keep = scale < 1e-6
         shift[keep], scale[keep] = 0.0, 1.0
         self.model.set_normalisation(shift, scale)
 
