@@ -38,6 +38,8 @@ SELECTIONS = ("uniform", "disagreement", "entropy")
 REWARD_INPUTS = ("events", "observation+events", "observation")
 #: ``--reward-output`` choices: the reward model's output layer.
 REWARD_OUTPUTS = ("linear", "tanh")
+#: ``--entropy-ends`` choices: how curious exploration's updates treat a collision or goal end.
+ENTROPY_ENDS = ("bootstrap", "terminal")
 #: ``--rater`` choices: the in-process synthetic rater (trainer.preference.synthetic), or
 #: the labelling service -- people, or ``fapl rate`` -- through its HTTP API
 #: (trainer.preference.service).
@@ -174,6 +176,16 @@ class TrainConfig:
     )
     """Reference states of the k-NN search per update: all of EB U B while it holds at most
     this many, else a uniform sample of this many (bounds the cost of an update)."""
+    entropy_ends: str = field(
+        default="bootstrap",
+        metadata=flag("entropy reward at collision / goal ends: bootstrap | terminal", HYBRID),
+    )
+    """How an update on the entropy reward treats a step that ended its episode by a
+    collision or at the goal: "bootstrap" (as a time-out: the value of the state reached
+    counts; the reward is >= 0, so "terminal" makes every end cost the novelty still to
+    come and pushes curious exploration towards time-outs) or "terminal" (no bootstrap, as
+    the env reward has it). The learnt and handcrafted rewards always end there
+    (docs/trainer.md, "The entropy reward")."""
 
     # --- preference learning (Algorithms 2-3; algo "fapl" / "apl") --------------------------
     labels: int = field(default=1_500, metadata=flag("total queries M over the run", PREFERENCE))
@@ -387,6 +399,7 @@ class TrainConfig:
             ("rater", RATERS),
             ("reward_inputs", REWARD_INPUTS),
             ("reward_output", REWARD_OUTPUTS),
+            ("entropy_ends", ENTROPY_ENDS),
         ):
             if getattr(self, name) not in choices:
                 raise fail(name, f"one of {list(choices)}")

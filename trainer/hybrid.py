@@ -234,20 +234,27 @@ class EntropyReward:
     of ``reference_size`` of them drawn without replacement for this minibatch (bounded cost
     per update on a CPU; a sample estimates the same neighbourhood sparsity, at a scale the
     running normalisation absorbs). A minibatch row is never its own neighbour.
-    Rows are stored without reward (:meth:`label` returns None).
+    Rows are stored without reward (:meth:`label` returns None). ``ends``: "bootstrap"
+    (default) gives the minibatch no terminations, so a collision or goal end bootstraps like
+    a time-out; "terminal" keeps the rows' own (``TrainConfig.entropy_ends``).
     """
 
     name = "entropy"
 
-    def __init__(self, spec: ObsSpec, k: int = 5, reference_size: int = 16_384) -> None:
+    def __init__(
+        self, spec: ObsSpec, k: int = 5, reference_size: int = 16_384, ends: str = "bootstrap"
+    ) -> None:
         if (
             isinstance(reference_size, bool)
             or not isinstance(reference_size, int)
             or reference_size <= k
         ):
             raise ValueError(f"reference_size must be an int > k={k}, got {reference_size!r}")
+        if ends not in ("bootstrap", "terminal"):
+            raise ValueError(f"ends must be 'bootstrap' or 'terminal', got {ends!r}")
         self.fn = StateEntropyReward(spec, EntropyConfig(k=k))
         self.reference_size = reference_size
+        self.ends = ends
 
     def prepare(self, buffers: Sequence[ReplayBuffer]) -> None:
         """Nothing to label: the reward is computed for each minibatch."""
@@ -286,7 +293,7 @@ class EntropyReward:
             t(rows["actions"]),
             t(rows["next_obs"]),
             reward.contiguous(),
-            t(rows["terminated"].astype(np.float32)),
+            t(rows["terminated"].astype(np.float32) * (self.ends == "terminal")),
             t(rows["truncated"].astype(np.float32)),
         )
         extra = {
@@ -310,5 +317,5 @@ def make_reward(cfg: TrainConfig, spec: ObsSpec) -> HandcraftedReward | EntropyR
         # the run's env: trainer.train builds CrowdVectorEnv(num_envs, preset, humans)
         return HandcraftedReward(make_config(cfg.preset, humans=cfg.humans))
     if cfg.reward == "entropy":
-        return EntropyReward(spec, cfg.entropy_k, cfg.entropy_reference)
+        return EntropyReward(spec, cfg.entropy_k, cfg.entropy_reference, cfg.entropy_ends)
     raise ValueError(f"TrainConfig.reward: unknown reward {cfg.reward!r}")

@@ -162,6 +162,38 @@ def test_entropy_reward_matches_a_brute_force_reference():
         assert knn_state_entropy(q.float(), r.float(), 1).shape == (16,)
 
 
+def test_entropy_updates_bootstrap_through_collision_and_goal_ends_unless_told():
+    """The entropy reward is >= 0: a terminal end would cost the novelty still to come, so
+    by default its minibatches carry no terminations (time-outs stay truncations)."""
+    spec = ObsSpec(3)
+    rng = np.random.default_rng(1)
+    buf = ReplayBuffer(200, spec.dim, name="EB")
+    n = 120
+    o = rng.normal(size=(n, spec.dim)).astype(np.float32)
+    o[:, spec.mask_slice] = rng.integers(0, 2, (n, 3))
+    ended = np.arange(n) % 10 == 9
+    buf.add(
+        o, rng.uniform(-1, 1, (n, 2)), o + 0.1, terminated=ended, truncated=np.arange(n) % 10 == 4,
+        collision=ended, goal=False, min_distance=1.0, source=Source.EXPLORATION, episode=0,
+        step=0,
+    )  # fmt: skip
+    batches = {
+        ends: EntropyReward(spec, k=3, reference_size=50, ends=ends).sample(
+            [buf], 64, np.random.default_rng(2)
+        )[0]
+        for ends in ("bootstrap", "terminal")
+    }
+    draw = np.random.default_rng(2).integers(0, n, 64)
+    assert ended[draw].any()
+    np.testing.assert_array_equal(batches["terminal"].terminations.numpy(), ended[draw])
+    assert not batches["bootstrap"].terminations.any()
+    for b in batches.values():
+        np.testing.assert_array_equal(b.truncations.numpy(), (np.arange(n) % 10 == 4)[draw])
+    np.testing.assert_array_equal(batches["bootstrap"].rewards, batches["terminal"].rewards)
+    with pytest.raises(ValueError, match="ends"):
+        EntropyReward(spec, k=3, reference_size=50, ends="never")
+
+
 def test_recorded_demonstrations_must_match_the_run(tmp_path, demos):
     path = tmp_path / "d.jsonl"
     write_jsonl(path, demos)

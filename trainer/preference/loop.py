@@ -278,7 +278,7 @@ class PreferenceReward:
         seeds = _seeds(cfg.seed)
         self.phase = "explore" if cfg.algo == "fapl" else "learn"
         self.entropy = (
-            EntropyReward(spec, cfg.entropy_k, cfg.entropy_reference)
+            EntropyReward(spec, cfg.entropy_k, cfg.entropy_reference, cfg.entropy_ends)
             if cfg.algo == "fapl"
             else None
         )
