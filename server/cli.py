@@ -135,9 +135,14 @@ def _serve(args: argparse.Namespace) -> int:
         sock.listen(2048)
         port = sock.getsockname()[1]
         where = db.url.render_as_string(hide_password=True)
+        store = settings.store_dir
+        if isinstance(store, str):
+            from server.store.objects import redact_url
+
+            store = redact_url(store)
         print(
             f"fapl serve: listening on http://{settings.host}:{port} "
-            f"(database {where}, store {settings.store_dir})",
+            f"(database {where}, store {store})",
             flush=True,
         )
         config = uvicorn.Config(
@@ -329,7 +334,7 @@ def _export_command(args: argparse.Namespace) -> int:
             )
         finally:
             db.dispose()
-    except (DomainError, ValueError, FileNotFoundError) as exc:
+    except (DomainError, ValueError, FileNotFoundError, ImportError) as exc:
         print(f"fapl: error: {exc}", file=sys.stderr)
         return 1
     print(

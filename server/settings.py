@@ -32,6 +32,16 @@ def _optional_path(value: str) -> Path | None:
     return Path(value) if value else None
 
 
+def store_location(value: str | os.PathLike[str]) -> Path | str:
+    """A segment store setting: an fsspec URL (``scheme://…``) stays a string, anything else
+    is a directory. (:class:`server.store.SegmentStore` makes the same distinction.)"""
+    if isinstance(value, str) and "://" in value:
+        return value
+    if not str(value):
+        raise ValueError("the segment store must be a directory or a URL, got ''")
+    return Path(value)
+
+
 @dataclass(frozen=True)
 class Settings:
     """Everything the service needs to run; validated on construction."""
@@ -44,12 +54,13 @@ class Settings:
         "or postgresql+psycopg://USER[:PASSWORD]@HOST:PORT/DB",
         parse=str,
     )
-    store_dir: Path = _setting(
+    store_dir: Path | str = _setting(
         Path("store"),
         env="FAPL_STORE_DIR",
         flag="--store",
-        help="directory of the MCAP segment store",
-        parse=Path,
+        help="the MCAP segment store: a directory, or an fsspec URL (file:///PATH, "
+        "memory://NAME in one process, s3://BUCKET/PREFIX with s3fs installed; docs/deploy.md)",
+        parse=store_location,
     )
     host: str = _setting(
         "127.0.0.1",

@@ -53,6 +53,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from server.settings import store_location
+
 __all__ = ["KINDS", "register", "run_job", "work"]
 
 #: Job kinds a worker can run.
@@ -90,9 +92,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--store",
-        type=Path,
-        default=Path(os.environ["FAPL_STORE_DIR"]) if os.environ.get("FAPL_STORE_DIR") else None,
-        help="the service's segment store directory (env FAPL_STORE_DIR): FAPL / APL jobs "
+        type=store_location,
+        default=store_location(os.environ["FAPL_STORE_DIR"])
+        if os.environ.get("FAPL_STORE_DIR")
+        else None,
+        help="the service's segment store, a directory or an fsspec URL such as "
+        "s3://BUCKET/PREFIX (env FAPL_STORE_DIR; docs/deploy.md): FAPL / APL jobs "
         "labelled by the service's raters publish their pairs there",
     )
     p.add_argument("--kind", choices=KINDS, default=None, help="claim only jobs of this kind")
@@ -175,7 +180,7 @@ def work(
     name: str,
     runs_dir: Path,
     *,
-    store: Path | None = None,
+    store: Path | str | None = None,
     kind: str | None = None,
     lease_s: float = 60.0,
     heartbeat_s: float = 20.0,
@@ -292,7 +297,7 @@ def run_job(
     *,
     lease_s: float,
     heartbeat_s: float,
-    store: Path | None = None,
+    store: Path | str | None = None,
     stop: threading.Event | None = None,
     on_line: Callable[[str], None] | None = None,
 ) -> str:
@@ -339,7 +344,9 @@ def run_job(
             _say(f"job {job.id}: failed, {message}")
             return "failed"
         config.update(
-            service_url=api.base_url, service_run=job.id, service_store=str(store.resolve())
+            service_url=api.base_url,
+            service_run=job.id,
+            service_store=store if isinstance(store, str) else str(store.resolve()),
         )
         env = {**os.environ, "FAPL_TOKEN": api.token or ""}
     try:  # a bad config fails the job with the field's name, before any child starts

@@ -110,9 +110,11 @@ class AppContext:
         """The app's :class:`server.store.SegmentStore`, opened once and shared (opening it
         removes writers' stale temporary files).
 
-        Raises Unavailable (503) if the store cannot be opened, so a misconfigured
-        ``--store`` is reported as such instead of as a 500. The message does not name the
-        directory (clients have no business knowing the server's paths); the log does.
+        Raises Unavailable (503) if the store cannot be opened (a missing directory or
+        prefix, an unreachable or unknown URL, its fsspec backend not installed), so a
+        misconfigured ``--store`` is reported as such instead of as a 500. The message does
+        not name the directory or URL (clients have no business knowing the server's
+        paths); the log does.
         """
         if self.store is not None:
             return self.store
@@ -127,6 +129,13 @@ class AppContext:
                     raise Unavailable(
                         "the segment store is not available (its directory does not exist; "
                         "the server log names it)"
+                    ) from exc
+                except (OSError, ImportError, ValueError) as exc:
+                    # A URL store: unreachable, refused, or its backend not installed.
+                    log.error("cannot open the segment store: %s", exc)
+                    raise Unavailable(
+                        "the segment store is not available (it cannot be opened; the server "
+                        "log says why)"
                     ) from exc
         return self.store
 

@@ -56,7 +56,8 @@ class CorruptStoreFile(StoreError, ValueError):
     """An MCAP file of the store cannot be read back: truncated, bad CRC, unfinished (no
     summary), or its records contradict its own metadata. Not the caller's fault."""
 
-    def __init__(self, path: Path | str, problem: str) -> None:
+    def __init__(self, path, problem: str) -> None:
         super().__init__(f"corrupt segment file {str(path)!r}: {problem}")
-        self.path = Path(path)
+        # A local path, or a URL store's ObjectFile (its str() is the URL, its .name the name).
+        self.path = path if hasattr(path, "open_exact") else Path(path)
         self.problem = problem

@@ -15,6 +15,10 @@ segment), and files are immutable once published, so :func:`read_summary` return
 :class:`FileSummary` that callers keep (``SegmentStore`` holds a small LRU of them) and pass
 to :func:`read_segment`; the summary is used only if the opened file is still the one it
 was read from (same size, mtime and inode), otherwise the file's own summary is read.
+
+A file is a local path, or an :class:`~server.store.objects.ObjectFile` of a store at an
+fsspec URL, read through :class:`~server.store.objects.RangeFile` with the same exact-range
+reads.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zstandard
 from mcap.data_stream import ReadDataStream
@@ -47,6 +52,9 @@ from server.store.schemas import (
 )
 from server.store.segment import Segment, SegmentMeta
 
+if TYPE_CHECKING:
+    from server.store.objects import ObjectFile, RangeFile
+
 __all__ = ["FileSummary", "SegmentRef", "read_file_index", "read_segment", "read_summary"]
 
 _MAGIC = b"\x89MCAP0\r\n"
@@ -62,7 +70,7 @@ class SegmentRef:
     """Where a segment lives: its metadata, its file and its block of log times."""
 
     meta: SegmentMeta
-    path: Path
+    path: Path | ObjectFile
     block: int
     block_ns: int
 
@@ -127,6 +135,9 @@ class ExactFile(io.BufferedIOBase):
         st = os.fstat(self._fd)
         return (st.st_size, st.st_mtime_ns, st.st_ino)
 
+    def will_read_tail(self) -> None:
+        """Nothing to do on a local file (a remote one fetches its tail in one request)."""
+
     def read(self, n: int | None = -1) -> bytes:
         if self.closed:
             raise ValueError("I/O operation on closed file")
@@ -169,16 +180,24 @@ class ExactFile(io.BufferedIOBase):
         super().close()
 
 
-def _open_binary(path: Path) -> ExactFile:
+def _as_file(path) -> Path | ObjectFile:
+    """A store's file as given (an ObjectFile), or a local path."""
+    return path if hasattr(path, "open_exact") else Path(path)
+
+
+def _open_binary(path: Path | ObjectFile) -> ExactFile | RangeFile:
     """Open a segment file for reading (one handle per read: no shared seek position)."""
-    return ExactFile(path)
+    if isinstance(path, Path):
+        return ExactFile(path)
+    return path.open_exact()
 
 
-def _open_tail(stream: ExactFile, path: Path) -> int:
+def _open_tail(stream: ExactFile | RangeFile, path: Path | ObjectFile) -> int:
     """Check the trailing magic, the footer and the summary CRC before trusting the summary
     (a truncated or overwritten tail must not be read as an index); preload the summary.
     Returns the summary's offset."""
     size = stream.size
+    stream.will_read_tail()
     tail_len = _FOOTER.size + len(_MAGIC)
     if size < len(_MAGIC) + tail_len:
         raise CorruptStoreFile(path, f"only {size} bytes long, too short for an MCAP file")
@@ -203,7 +222,7 @@ def _open_tail(stream: ExactFile, path: Path) -> int:
     return summary_start
 
 
-def _summary(reader: SeekingReader, path: Path) -> Summary:
+def _summary(reader: SeekingReader, path: Path | ObjectFile) -> Summary:
     summary = reader.get_summary()
     if summary is None:
         raise CorruptStoreFile(path, "it has no summary section")
@@ -222,16 +241,17 @@ def _summary(reader: SeekingReader, path: Path) -> Summary:
 @dataclass(frozen=True)
 class FileSummary:
     """A file's parsed and validated summary, and the identity of the file it came from
-    (``(size, mtime_ns, inode)``, as :meth:`ExactFile.identity` gives it)."""
+    (``(size, mtime_ns, inode)``, as :meth:`ExactFile.identity` gives it; a URL store's
+    file: what its listing said)."""
 
     summary: Summary
-    identity: tuple[int, int, int]
+    identity: tuple
 
 
-def read_summary(path: str | os.PathLike[str]) -> FileSummary:
+def read_summary(path: str | os.PathLike[str] | ObjectFile) -> FileSummary:
     """The summary of one file, checked as :func:`read_segment` checks it (magic, footer,
     CRC, a JSON step channel). Raises :class:`CorruptStoreFile` naming the problem."""
-    path = Path(path)
+    path = _as_file(path)
     with _open_binary(path) as stream:
         try:
             _open_tail(stream, path)
@@ -243,14 +263,14 @@ def read_summary(path: str | os.PathLike[str]) -> FileSummary:
             raise CorruptStoreFile(path, f"{type(exc).__name__}: {exc}") from exc
 
 
-def read_file_index(path: str | os.PathLike[str]) -> list[SegmentRef]:
+def read_file_index(path: str | os.PathLike[str] | ObjectFile) -> list[SegmentRef]:
     """The segments of one file, in block order, from its summary and metadata only.
 
     Raises :class:`CorruptStoreFile` naming the file and the problem if the file is
     truncated, unfinished, fails its summary CRC, or its metadata is malformed or
     contradicts the summary's statistics.
     """
-    path = Path(path)
+    path = _as_file(path)
     with _open_binary(path) as stream:
         try:
             summary_start = _open_tail(stream, path)
@@ -302,7 +322,9 @@ def read_file_index(path: str | os.PathLike[str]) -> list[SegmentRef]:
     return refs
 
 
-def _step_messages(stream: ExactFile, summary: Summary, start: int, end: int) -> list[Message]:
+def _step_messages(
+    stream: ExactFile | RangeFile, summary: Summary, start: int, end: int
+) -> list[Message]:
     """The step messages with log time in ``[start, end)``, in log-time order (ties by
     position in the file), from the chunks the summary's index says overlap the window.
 
@@ -316,6 +338,8 @@ def _step_messages(stream: ExactFile, summary: Summary, start: int, end: int) ->
             continue
         if index.message_index_offsets and not step & index.message_index_offsets.keys():
             continue  # the chunk has no step message at all
+        # The whole chunk record in one read (one request on a URL store), then parsed.
+        stream.preload(index.chunk_start_offset, index.chunk_start_offset + index.chunk_length)
         stream.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and record length
         chunk = Chunk.read(ReadDataStream(stream))
         for k, record in enumerate(breakup_chunk(chunk, validate_crc=True)):

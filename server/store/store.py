@@ -13,6 +13,12 @@ the parsed summaries of recently read files: parsing a file's summary (an index 
 segment) cost most of a read, and a published file never changes. Both are keyed by the
 file's identity (size, mtime, inode), and a file that changes or goes away is dropped from
 both.
+
+``root`` may also be an fsspec URL (``s3://bucket/prefix``, ``file:///…``, ``memory://…``):
+the same store over :class:`server.store.objects.ObjectDirectory` (listing instead of
+``scandir``, ranged reads, uploads published without overwriting), its files keyed by name
+and what the listing says (size, ETag, mtime). A plain path is the local directory, read
+with plain file operations as before.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from pathlib import Path
 
 from server.store.cache import CacheInfo, LRUCache
 from server.store.errors import CorruptStoreFile, DuplicateSegmentError, SegmentNotFound
+from server.store.objects import ObjectDirectory, ObjectFile, is_store_url
 from server.store.reader import (
     FileSummary,
     SegmentRef,
@@ -36,7 +43,7 @@ from server.store.reader import (
     read_summary,
 )
 from server.store.segment import SOURCES, Segment
-from server.store.writer import write_segments
+from server.store.writer import is_segment_file_name, is_temp_file_name, write_segments
 
 __all__ = ["SegmentStore"]
 
@@ -50,22 +57,57 @@ STALE_TEMP_SECONDS = 3600.0
 
 @dataclass(frozen=True)
 class _FileEntry:
-    key: tuple[int, int, int]  # (size, mtime_ns, inode): a change means a different file
+    # (size, mtime_ns, inode) of a local file, (size, ETag, mtime, inode) of a URL store's:
+    # a change means a different file.
+    key: tuple
     refs: tuple[SegmentRef, ...]
     error: CorruptStoreFile | None = None
 
 
-def _is_segment_file(name: str) -> bool:
-    return name.endswith(".mcap") and not name.startswith(".")
+class _Directory:
+    """The files of a local directory, with plain file operations (the default store)."""
 
+    def __init__(self, root: str | os.PathLike[str], *, create: bool) -> None:
+        self.root = Path(root)
+        if create:
+            self.root.mkdir(parents=True, exist_ok=True)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"segment store directory {str(self.root)!r} does not exist")
 
-def _is_temp_file(name: str) -> bool:
-    """A writer's ``.<name>.<random>.tmp`` (server.store.writer)."""
-    return name.startswith(".") and name.endswith(".tmp")
+    def scan(self) -> dict[str, tuple[int, int, int]]:
+        seen: dict[str, tuple[int, int, int]] = {}
+        with os.scandir(self.root) as it:
+            for entry in it:
+                if is_segment_file_name(entry.name) and entry.is_file():
+                    st = entry.stat()
+                    seen[entry.name] = (st.st_size, st.st_mtime_ns, st.st_ino)
+        return seen
+
+    def location(self, name: str, key: tuple) -> Path:
+        return self.root / name
+
+    def temp_files(self) -> list[Path]:
+        return sorted(p for p in self.root.iterdir() if is_temp_file_name(p.name))
+
+    def remove_stale_temp_files(self, older_than: float, now: float) -> list[Path]:
+        removed = []
+        for path in self.temp_files():
+            try:
+                if now - path.stat().st_mtime > older_than:
+                    path.unlink()
+                    removed.append(path)
+            except FileNotFoundError:
+                continue  # published or removed meanwhile
+            except PermissionError as exc:
+                log.warning("cannot remove the stale temporary file %s: %s", path, exc)
+        return removed
+
+    def write(self, name: str, segments: Sequence[Segment], *, scene: bool) -> Path:
+        return write_segments(self.root / name, segments, scene=scene)
 
 
 class SegmentStore:
-    """The segment files of one directory.
+    """The segment files of one directory, or of one prefix of an fsspec URL.
 
     ``cache_size``: decoded segments kept in memory (LRU, by count). ``summary_cache_size``:
     parsed file summaries kept (LRU, by file), used by reads that miss the segment cache
@@ -76,6 +118,11 @@ class SegmentStore:
     delete writers' temporary files older than :data:`STALE_TEMP_SECONDS` on opening.
     ``paths_in_errors=False``: errors name the store's files by name only and never its
     directory (the service's store: its errors reach clients).
+
+    A ``root`` with a scheme (``s3://bucket/prefix``, ``file:///srv/store``,
+    ``memory://store``) opens the store through fsspec (docs/deploy.md);
+    ``storage_options`` then go to its filesystem (credentials, endpoint...). Anything
+    else is a local directory.
     """
 
     def __init__(
@@ -88,14 +135,23 @@ class SegmentStore:
         create: bool = False,
         sweep_temp: bool = True,
         paths_in_errors: bool = True,
+        storage_options: dict | None = None,
     ) -> None:
         if on_corrupt not in _ON_CORRUPT:
             raise ValueError(f"on_corrupt must be one of {_ON_CORRUPT}, got {on_corrupt!r}")
-        self._root = Path(root)
-        if create:
-            self._root.mkdir(parents=True, exist_ok=True)
-        if not self._root.is_dir():
-            raise FileNotFoundError(f"segment store directory {str(self._root)!r} does not exist")
+        self._files_of: _Directory | ObjectDirectory
+        if is_store_url(root):
+            self._files_of = ObjectDirectory(
+                str(root),
+                create=create,
+                storage_options=storage_options,
+                paths_in_errors=paths_in_errors,
+            )
+        else:
+            if storage_options:
+                raise ValueError("storage_options are for a store URL, not a directory")
+            self._files_of = _Directory(root, create=create)
+        self._root = self._files_of.root
         self._on_corrupt = on_corrupt
         self._cache: LRUCache[tuple, Segment] = LRUCache(cache_size)
         self._summaries: LRUCache[tuple, FileSummary] = LRUCache(summary_cache_size)
@@ -103,31 +159,30 @@ class SegmentStore:
         self._write_lock = threading.Lock()
         self._files: dict[str, _FileEntry] = {}
         self._by_id: dict[str, SegmentRef] = {}
-        self._dupes: dict[str, list[Path]] = {}
+        self._dupes: dict[str, list[Path | ObjectFile]] = {}
         self._paths_in_errors = paths_in_errors
         if sweep_temp:
             self.remove_stale_temp_files()
         self.refresh()
 
     @property
-    def root(self) -> Path:
+    def root(self) -> Path | str:
+        """The directory, or the URL (without credentials) of a URL store."""
         return self._root
+
+    def _location(self, name: str) -> Path | ObjectFile:
+        return self._files_of.location(name, self._files[name].key)
 
     # --- index ----------------------------------------------------------------------------
 
-    def refresh(self) -> list[Path]:
+    def refresh(self) -> list[Path | ObjectFile]:
         """Index new or changed files, forget removed ones; return the files (re)indexed."""
         with self._lock:
-            seen: dict[str, tuple[int, int, int]] = {}
-            with os.scandir(self._root) as it:
-                for entry in it:
-                    if _is_segment_file(entry.name) and entry.is_file():
-                        st = entry.stat()
-                        seen[entry.name] = (st.st_size, st.st_mtime_ns, st.st_ino)
+            seen = self._files_of.scan()
             files = {n: e for n, e in self._files.items() if seen.get(n) == e.key}
-            fresh: list[Path] = []
+            fresh: list[Path | ObjectFile] = []
             for name in sorted(seen.keys() - files.keys()):
-                path = self._root / name
+                path = self._files_of.location(name, seen[name])
                 try:
                     refs = tuple(read_file_index(path))
                 except FileNotFoundError:
@@ -150,7 +205,7 @@ class SegmentStore:
 
     def _rebuild_ids(self) -> None:
         by_id: dict[str, SegmentRef] = {}
-        dupes: dict[str, list[Path]] = {}
+        dupes: dict[str, list[Path | ObjectFile]] = {}
         for name in sorted(self._files):
             for ref in self._files[name].refs:
                 if ref.segment_id in by_id:
@@ -173,39 +228,31 @@ class SegmentStore:
             if key[0] == ref.path.name:
                 self._summaries.discard(key)
 
-    def files(self) -> list[Path]:
+    def files(self) -> list[Path | ObjectFile]:
         """The readable segment files currently indexed, by name."""
         with self._lock:
-            return [self._root / n for n in sorted(self._files) if self._files[n].error is None]
+            return [self._location(n) for n in sorted(self._files) if self._files[n].error is None]
 
-    def corrupt_files(self) -> dict[Path, CorruptStoreFile]:
+    def corrupt_files(self) -> dict[Path | ObjectFile, CorruptStoreFile]:
         """Files skipped as damaged (only with ``on_corrupt="skip"``) and why."""
         with self._lock:
-            return {self._root / n: e.error for n, e in self._files.items() if e.error}
+            return {self._location(n): e.error for n, e in self._files.items() if e.error}
 
-    def stale_temp_files(self) -> list[Path]:
+    def stale_temp_files(self) -> list[Path | ObjectFile]:
         """Temporary files left by writers that died before publishing (or, while a writer
         runs, its file in progress)."""
-        return sorted(p for p in self._root.iterdir() if _is_temp_file(p.name))
+        return self._files_of.temp_files()
 
     def remove_stale_temp_files(
         self, older_than: float = STALE_TEMP_SECONDS, *, now: float | None = None
-    ) -> list[Path]:
+    ) -> list[Path | ObjectFile]:
         """Delete the writers' temporary files last modified more than ``older_than``
-        seconds ago: a writer in progress keeps its file fresh, one that died left it.
-        Returns the files removed. Runs when a store is opened (``sweep_temp``); a store
-        this process may not write to is left as it is (logged)."""
+        seconds ago: a writer in progress keeps its file fresh, one that died left it
+        (an upload to an object store is one request: its temporary object is as old as
+        its upload). Returns the files removed. Runs when a store is opened
+        (``sweep_temp``); a store this process may not write to is left as it is (logged)."""
         now = time.time() if now is None else now
-        removed = []
-        for path in self.stale_temp_files():
-            try:
-                if now - path.stat().st_mtime > older_than:
-                    path.unlink()
-                    removed.append(path)
-            except FileNotFoundError:
-                continue  # published or removed meanwhile
-            except PermissionError as exc:
-                log.warning("cannot remove the stale temporary file %s: %s", path, exc)
+        removed = self._files_of.remove_stale_temp_files(older_than, now)
         if removed:
             log.info("removed %d stale temporary file(s) from %s", len(removed), self._root)
         return removed
@@ -324,9 +371,9 @@ class SegmentStore:
         *,
         name: str | None = None,
         scene: bool = True,
-    ) -> Path:
+    ) -> Path | ObjectFile:
         """Write a batch (any sources: expert demonstrations too) as one new file of the
-        store and index it. ``name`` defaults to ``segments-<hash of the ids>.mcap``.
+        store and index it (on a URL store: built locally, uploaded, published whole). ``name`` defaults to ``segments-<hash of the ids>.mcap``.
 
         Raises :class:`DuplicateSegmentError` if a segment id is already in the store.
         (Writers in other processes are not seen until their file is published; ids in the
@@ -349,6 +396,6 @@ class SegmentStore:
                 name = f"segments-{digest.hexdigest()[:16]}.mcap"
             if Path(name).name != name:
                 raise ValueError(f"file name must not contain a directory, got {name!r}")
-            path = write_segments(self._root / name, segments, scene=scene)
+            path = self._files_of.write(name, segments, scene=scene)
             self.refresh()
         return path

@@ -38,13 +38,29 @@ from server.store.schemas import (
 )
 from server.store.segment import Segment
 
-__all__ = ["write_segments", "DEFAULT_CHUNK_SIZE", "LIBRARY"]
+__all__ = [
+    "write_segments",
+    "DEFAULT_CHUNK_SIZE",
+    "LIBRARY",
+    "is_segment_file_name",
+    "is_temp_file_name",
+]
 
 #: Uncompressed chunk size limit, in bytes. Chunks also end at every segment boundary.
 DEFAULT_CHUNK_SIZE = 1 << 20
 
 #: The MCAP header's ``library`` field.
 LIBRARY = f"fapl-segment-store/{FORMAT_VERSION}; {LIBRARY_IDENTIFIER}"
+
+
+def is_segment_file_name(name: str) -> bool:
+    """A published segment file of a store: ``*.mcap``, not hidden."""
+    return name.endswith(".mcap") and not name.startswith(".")
+
+
+def is_temp_file_name(name: str) -> bool:
+    """A writer's temporary ``.<name>.<random>.tmp`` (here, or an object store's upload)."""
+    return name.startswith(".") and name.endswith(".tmp")
 
 
 def _check_batch(path: Path, segments: Sequence[Segment]) -> None:

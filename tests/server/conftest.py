@@ -26,6 +26,8 @@ from pathlib import Path
 import httpx
 import pytest
 from private_postgres import PrivatePostgres, private_postgres_or_skip
+from store_backends import KINDS as STORE_KINDS
+from store_backends import Backend, make_backend
 from sqlalchemy import create_engine, inspect, select, text
 from sqlalchemy.pool import NullPool
 
@@ -365,6 +367,13 @@ def fapl_cli():
 def served():
     """``with served(db_url, tmp_path, *flags) as s``: a real ``fapl serve`` subprocess."""
     return fapl_serve
+
+
+@pytest.fixture(params=STORE_KINDS)
+def store_backend(request, tmp_path) -> Iterator[Backend]:
+    """An empty segment store root of each kind: a directory (plain path), ``file://`` and
+    ``memory://`` (the fsspec code path of object storage); see :mod:`store_backends`."""
+    yield from make_backend(request.param, tmp_path)
 
 
 @pytest.fixture

@@ -1,5 +1,9 @@
 """The segment store on real files: round trips, indexed reads, atomicity, cache, threads,
-and every kind of bad input or damaged file."""
+and every kind of bad input or damaged file.
+
+Tests of a ``SegmentStore`` take ``store_backend`` and run on each kind of root: a local
+directory, ``file://`` and ``memory://`` (tests/server/store_backends.py); tests of the file
+format itself (``write_segments``, ``read_file_index`` on a path) run on local files."""
 
 from __future__ import annotations
 
@@ -18,6 +22,7 @@ import pytest
 import zstandard
 from mcap.reader import SeekingReader
 
+import server.store.objects as objects_mod
 import server.store.reader as reader_mod
 import server.store.writer as writer_mod
 from envsim.record import StepEvents, StepRecord
@@ -79,10 +84,13 @@ def chunk_ranges(path: Path) -> list[tuple[int, int, int, int]]:
 
 @pytest.fixture
 def recorded_reads(monkeypatch):
-    """Every byte range the store reads from disk (through its exact-read file class)."""
+    """Every byte range the store reads from disk or from a URL store (through its
+    exact-read file classes)."""
     log: list[tuple[int, int]] = []
 
     def opener(path):
+        if not isinstance(path, Path):  # a URL store's file
+            return path.open_exact(on_read=lambda a, b: log.append((a, b)))
         return reader_mod.ExactFile(path, on_read=lambda a, b: log.append((a, b)))
 
     monkeypatch.setattr(reader_mod, "_open_binary", opener)
@@ -96,12 +104,12 @@ def overlaps(a: tuple[int, int], b: tuple[int, int]) -> bool:
 # --- round trips ------------------------------------------------------------------------
 
 
-def test_round_trip_is_exact(tmp_path):
+def test_round_trip_is_exact(store_backend):
     batch = make_batch(1, n=8)
-    store = SegmentStore(tmp_path)
+    store = SegmentStore(store_backend.root)
     path = store.write_segments(batch)
-    assert path.parent == tmp_path and path.suffix == ".mcap"
-    again = SegmentStore(tmp_path)  # a fresh process's view: index from the file alone
+    assert path.name.endswith(".mcap") and store_backend.names() == [path.name]
+    again = SegmentStore(store_backend.root)  # a fresh process's view: index from the file
     assert [r.segment_id for r in again.list_segments()] == [s.segment_id for s in batch]
     for seg in batch:
         got = again.read(seg.segment_id)
@@ -112,9 +120,9 @@ def test_round_trip_is_exact(tmp_path):
     assert math.isinf(again.get(no_humans.segment_id).meta.stats.min_distance)
 
 
-def test_listing_carries_metadata_and_stats(tmp_path):
+def test_listing_carries_metadata_and_stats(store_backend):
     batch = make_batch(2, n=4)
-    store = SegmentStore(tmp_path)
+    store = SegmentStore(store_backend.root)
     store.write_segments(batch)
     refs = store.list_segments()
     for block, (ref, seg) in enumerate(zip(refs, batch, strict=True)):
@@ -142,7 +150,7 @@ def test_metadata_values_are_strings_and_parse_back(tmp_path):
     assert (meta, block, block_ns) == (seg.meta, 7, BLOCK_NS)
 
 
-def test_demonstration_is_an_expert_segment_with_annotations(tmp_path):
+def test_demonstration_is_an_expert_segment_with_annotations(store_backend):
     rng = np.random.default_rng(4)
     records = random_records(rng, 40, 5)
     demo = Segment.build(
@@ -152,7 +160,7 @@ def test_demonstration_is_an_expert_segment_with_annotations(tmp_path):
         source="expert",
         extra={"rater": "alice", "input": "keyboard"},
     )
-    store = SegmentStore(tmp_path)
+    store = SegmentStore(store_backend.root)
     store.write_segments([demo])
     ref = store.locate(demo.segment_id)
     assert ref.meta.source == "expert" and dict(ref.meta.extra) == {
@@ -162,9 +170,9 @@ def test_demonstration_is_an_expert_segment_with_annotations(tmp_path):
     assert store.get(demo.segment_id) == demo
 
 
-def test_arrays_match_records_and_are_read_only(tmp_path):
+def test_arrays_match_records_and_are_read_only(store_backend):
     seg = make_batch(5, n=1)[0]
-    store = SegmentStore(tmp_path)
+    store = SegmentStore(store_backend.root)
     store.write_segments([seg])
     arr = store.get(seg.segment_id).arrays()
     T, N = seg.meta.length, seg.meta.n_humans
@@ -255,18 +263,22 @@ def test_schemas_are_within_what_foxglove_parses():
 # --- indexed reads ----------------------------------------------------------------------
 
 
-def test_listing_reads_no_chunk(tmp_path, recorded_reads, monkeypatch):
+def test_listing_reads_no_chunk(store_backend, tmp_path, recorded_reads, monkeypatch):
     batch = make_batch(9, n=6)
     path = write_segments(tmp_path / "s.mcap", batch)
     chunks = chunk_ranges(path)
+    store_backend.put_bytes("s.mcap", path.read_bytes())
     assert len(chunks) >= len(batch)
 
     def no_decompression(*args, **kwargs):
         raise AssertionError("listing decompressed a chunk")
 
     monkeypatch.setattr(zstandard, "decompress", no_decompression)
+    # A URL store fetches the last TAIL_GUESS bytes at once (a file this small, whole:
+    # test_store_objects): a small guess shows it too reads nothing but the tail.
+    monkeypatch.setattr(objects_mod, "TAIL_GUESS", 64)
     recorded_reads.clear()
-    store = SegmentStore(tmp_path)
+    store = SegmentStore(store_backend.root)
     refs = store.list_segments()
     assert [r.segment_id for r in refs] == [s.segment_id for s in batch]
     assert recorded_reads, "the recording wrapper saw no reads at all"
@@ -278,11 +290,15 @@ def test_listing_reads_no_chunk(tmp_path, recorded_reads, monkeypatch):
     assert all(r == (0, 8) or r[0] >= last_chunk_end for r in recorded_reads), recorded_reads
 
 
-def test_time_window_seek_reads_exactly_one_segment(tmp_path, recorded_reads):
+def test_time_window_seek_reads_exactly_one_segment(
+    store_backend, tmp_path, recorded_reads, monkeypatch
+):
+    monkeypatch.setattr(objects_mod, "TAIL_GUESS", 64)  # see test_listing_reads_no_chunk
     batch = make_batch(10, n=5)
     path = write_segments(tmp_path / "s.mcap", batch)
     chunks = chunk_ranges(path)
-    refs = read_file_index(path)
+    store_backend.put_bytes("s.mcap", path.read_bytes())
+    refs = SegmentStore(store_backend.root).list_segments()
     for ref, seg in zip(refs, batch, strict=True):
         start, end = ref.window
         mine = [c for c in chunks if start <= c[2] and c[3] < end]
@@ -422,9 +438,9 @@ def test_lru_loads_once_for_concurrent_callers_and_does_not_cache_errors():
     assert cache.get_or_load("bad", lambda: 5) == 5
 
 
-def test_store_cache_is_bounded_and_evicts_in_lru_order(tmp_path):
+def test_store_cache_is_bounded_and_evicts_in_lru_order(store_backend):
     batch = make_batch(16, n=4)
-    store = SegmentStore(tmp_path, cache_size=2)
+    store = SegmentStore(store_backend.root, cache_size=2)
     store.write_segments(batch)
     a, b, c, _ = (s.segment_id for s in batch)
     first = store.get(a)
@@ -441,8 +457,8 @@ def test_store_cache_is_bounded_and_evicts_in_lru_order(tmp_path):
 # --- concurrency --------------------------------------------------------------------------
 
 
-def test_concurrent_readers_and_a_writer(tmp_path):
-    store = SegmentStore(tmp_path, cache_size=5)
+def test_concurrent_readers_and_a_writer(store_backend):
+    store = SegmentStore(store_backend.root, cache_size=5)
     initial = make_batch(17, n=4, run="r0") + make_batch(18, n=4, run="r1")
     store.write_segments(initial[:4])
     store.write_segments(initial[4:])
@@ -472,7 +488,7 @@ def test_concurrent_readers_and_a_writer(tmp_path):
     def writer() -> None:
         try:
             for b in later:
-                SegmentStore(tmp_path).write_segments(b)  # another writer, same directory
+                SegmentStore(store_backend.root).write_segments(b)  # another writer, same store
         except BaseException as exc:
             errors.append(exc)
         finally:
@@ -495,52 +511,56 @@ def test_concurrent_readers_and_a_writer(tmp_path):
 # --- the store's directory ----------------------------------------------------------------
 
 
-def test_new_and_removed_files_are_noticed(tmp_path):
-    store = SegmentStore(tmp_path)
+def test_new_and_removed_files_are_noticed(store_backend):
+    store = SegmentStore(store_backend.root)
     a, b = make_batch(20, n=2, run="a"), make_batch(21, n=2, run="b")
-    write_segments(tmp_path / "a.mcap", a)  # written behind the store's back
+    store_backend.write_file("a.mcap", a)  # written behind the store's back
     assert store.get(a[0].segment_id) == a[0]  # an unknown id triggers a refresh
-    write_segments(tmp_path / "b.mcap", b)
+    store_backend.write_file("b.mcap", b)
     assert len(store.list_segments()) == 4
     store.get(b[1].segment_id)
-    (tmp_path / "b.mcap").unlink()
+    store_backend.remove("b.mcap")
     with pytest.raises(SegmentNotFound, match=b[0].segment_id):
         store.read(b[0].segment_id)  # the missing file is noticed and the index refreshed
     with pytest.raises(SegmentNotFound, match=b[1].segment_id):
         store.get(b[1].segment_id)  # the refresh also dropped its cached copy
     assert [r.meta.run for r in store.list_segments()] == ["a", "a"]
-    (tmp_path / "notes.txt").write_text("not a segment file")
-    (tmp_path / ".hidden.mcap").write_bytes(b"junk")
+    store_backend.put_bytes("notes.txt", b"not a segment file")
+    store_backend.put_bytes(".hidden.mcap", b"junk")
     assert len(store.list_segments()) == 2
 
 
-def test_duplicate_ids_are_refused_or_reported(tmp_path):
-    store = SegmentStore(tmp_path)
+def test_duplicate_ids_are_refused_or_reported(store_backend, tmp_path):
+    store = SegmentStore(store_backend.root)
     batch = make_batch(22, n=2)
     store.write_segments(batch)
     with pytest.raises(DuplicateSegmentError, match=batch[0].segment_id):
         store.write_segments([batch[0]], name="again.mcap")
     with pytest.raises(DuplicateSegmentError, match="appears twice in the batch"):
         write_segments(tmp_path / "twice.mcap", [batch[1], batch[1]])
-    write_segments(tmp_path / "zz.mcap", [batch[1]])  # bypassing the store's check
+    store_backend.write_file("zz.mcap", [batch[1]])  # bypassing the store's check
     store.refresh()
     with pytest.raises(DuplicateSegmentError, match="several files.*zz.mcap"):
         store.get(batch[1].segment_id)
     assert store.get(batch[0].segment_id) == batch[0]
 
 
-def test_unknown_id_and_missing_directory(tmp_path):
-    store = SegmentStore(tmp_path)
+def test_unknown_id_and_missing_directory(store_backend):
+    store = SegmentStore(store_backend.root)
     with pytest.raises(SegmentNotFound) as info:
         store.get("no-such-segment")
     assert isinstance(info.value, KeyError)
     assert (
         str(info.value)
-        == f"unknown segment id 'no-such-segment' in segment store {str(tmp_path)!r}"
+        == f"unknown segment id 'no-such-segment' in segment store {str(store_backend.root)!r}"
     )
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        SegmentStore(tmp_path / "missing")
-    assert SegmentStore(tmp_path / "made", create=True).list_segments() == []
+        SegmentStore(store_backend.child("missing").root)
+    assert SegmentStore(store_backend.child("made").root, create=True).list_segments() == []
+    quiet = SegmentStore(store_backend.root, paths_in_errors=False)
+    with pytest.raises(SegmentNotFound) as info:
+        quiet.get("no-such-segment")
+    assert str(info.value) == "unknown segment id 'no-such-segment' in the segment store"
 
 
 # --- bad segments ---------------------------------------------------------------------------
@@ -606,14 +626,15 @@ def _flip(path: Path, offset: int) -> None:
     path.write_bytes(bytes(data))
 
 
-def test_truncated_file_is_reported_by_name(tmp_path):
+def test_truncated_file_is_reported_by_name(store_backend, tmp_path):
     path = write_segments(tmp_path / "t.mcap", make_batch(24, n=3))
     data = path.read_bytes()
     path.write_bytes(data[: len(data) - 100])
     with pytest.raises(CorruptStoreFile, match=r"t\.mcap.*no MCAP magic at the end"):
         read_file_index(path)
-    with pytest.raises(CorruptStoreFile, match=r"t\.mcap"):
-        SegmentStore(tmp_path)
+    store_backend.put_bytes("t.mcap", path.read_bytes())
+    with pytest.raises(CorruptStoreFile, match=r"t\.mcap.*no MCAP magic at the end"):
+        SegmentStore(store_backend.root)
     path.write_bytes(data[:20])
     with pytest.raises(CorruptStoreFile, match="too short"):
         read_file_index(path)
@@ -632,13 +653,14 @@ def test_summary_damage_fails_its_crc(tmp_path):
         read_file_index(path)
 
 
-def test_chunk_damage_fails_the_segment_read_not_the_listing(tmp_path):
+def test_chunk_damage_fails_the_segment_read_not_the_listing(store_backend, tmp_path):
     batch = make_batch(26, n=3)
     path = write_segments(tmp_path / "s.mcap", batch)
     chunks = chunk_ranges(path)
     start = chunks[1][0]
     _flip(path, start + 60)  # inside the compressed data of segment 1's chunk
-    store = SegmentStore(tmp_path)
+    store_backend.put_bytes("s.mcap", path.read_bytes())
+    store = SegmentStore(store_backend.root)
     assert len(store.list_segments()) == 3  # the index is intact
     assert store.get(batch[0].segment_id) == batch[0]
     with pytest.raises(CorruptStoreFile, match=rf"s\.mcap.*{batch[1].segment_id}"):
@@ -676,17 +698,18 @@ def test_bad_metadata_in_a_file_is_named(tmp_path):
         read_file_index(path)
 
 
-def test_skip_mode_keeps_the_good_files(tmp_path):
+def test_skip_mode_keeps_the_good_files(store_backend, tmp_path):
     good = make_batch(28, n=2)
-    write_segments(tmp_path / "good.mcap", good)
+    store_backend.write_file("good.mcap", good)
     bad = write_segments(tmp_path / "bad.mcap", make_batch(29, n=2))
-    bad.write_bytes(bad.read_bytes()[:-50])
-    store = SegmentStore(tmp_path, on_corrupt="skip")
+    store_backend.put_bytes("bad.mcap", bad.read_bytes()[:-50])
+    store = SegmentStore(store_backend.root, on_corrupt="skip")
     assert [r.segment_id for r in store.list_segments()] == [s.segment_id for s in good]
-    assert list(store.corrupt_files()) == [bad]
-    assert store.files() == [tmp_path / "good.mcap"]
+    assert [p.name for p in store.corrupt_files()] == ["bad.mcap"]
+    assert [p.name for p in store.files()] == ["good.mcap"]
+    assert [str(p) for p in store.files()] == [f"{store_backend.root}/good.mcap"]
     with pytest.raises(ValueError, match="on_corrupt"):
-        SegmentStore(tmp_path, on_corrupt="ignore")
+        SegmentStore(store_backend.root, on_corrupt="ignore")
 
 
 def test_events_survive_round_trip(tmp_path):
@@ -721,7 +744,7 @@ def test_docs_describe_every_metadata_key():
     assert missing == [], f"docs/segment-store.md does not describe {missing}"
 
 
-def test_simulator_episodes_round_trip(tmp_path):
+def test_simulator_episodes_round_trip(store_backend):
     # Records from the real crowd simulator, not just synthetic ones: one whole episode
     # per segment, driving straight at the goal through the crowd.
     from envsim.env import CrowdEnv
@@ -740,7 +763,7 @@ def test_simulator_episodes_round_trip(tmp_path):
             if terminated or truncated:
                 break
         segments.append(Segment.build(records, run="sim", episode=episode, source="policy"))
-    store = SegmentStore(tmp_path)
+    store = SegmentStore(store_backend.root)
     store.write_segments(segments)
     for seg in segments:
         assert store.read(seg.segment_id) == seg

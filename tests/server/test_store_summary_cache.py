@@ -1,5 +1,6 @@
 """The segment store's cache of parsed file summaries: one parse per file, and never a
-summary of another file (replaced or rewritten under the same name)."""
+summary of another file (replaced or rewritten under the same name). Store-level tests run on
+each kind of root (``store_backend``: a directory, ``file://``, ``memory://``)."""
 
 from __future__ import annotations
 
@@ -36,10 +37,10 @@ def summary_parses(monkeypatch):
     return calls
 
 
-def test_reads_of_one_file_parse_its_summary_once(tmp_path, summary_parses):
+def test_reads_of_one_file_parse_its_summary_once(store_backend, summary_parses):
     segments = batch(1, 12)
-    SegmentStore(tmp_path, create=True).write_segments(segments, name="a.mcap")
-    store = SegmentStore(tmp_path, cache_size=0)  # no decoded-segment cache: every get reads
+    SegmentStore(store_backend.root, create=True).write_segments(segments, name="a.mcap")
+    store = SegmentStore(store_backend.root, cache_size=0)  # no decoded-segment cache: every get reads
     summary_parses[0] = 0
     for _ in range(2):
         for seg in segments:
@@ -51,12 +52,12 @@ def test_reads_of_one_file_parse_its_summary_once(tmp_path, summary_parses):
     assert info.hits == 4 * len(segments) - 1
 
 
-def test_summary_cache_is_bounded_by_files(tmp_path, summary_parses):
+def test_summary_cache_is_bounded_by_files(store_backend, summary_parses):
     a, b = batch(2, 3, "a"), batch(3, 3, "b")
-    writer = SegmentStore(tmp_path, create=True)
+    writer = SegmentStore(store_backend.root, create=True)
     writer.write_segments(a, name="a.mcap")
     writer.write_segments(b, name="b.mcap")
-    store = SegmentStore(tmp_path, cache_size=0, summary_cache_size=1)
+    store = SegmentStore(store_backend.root, cache_size=0, summary_cache_size=1)
     summary_parses[0] = 0
     for seg in (a[0], a[1], b[0], b[1], a[2]):
         assert store.read(seg.segment_id) == seg
@@ -64,17 +65,20 @@ def test_summary_cache_is_bounded_by_files(tmp_path, summary_parses):
     assert store.summary_cache_info().size == 1
 
 
-def test_a_replaced_file_is_read_with_its_own_summary(tmp_path):
+def test_a_replaced_file_is_read_with_its_own_summary(store_backend, tmp_path):
     """Same name, other content: the store re-indexes it and never seeks with the old
     summary (the offsets would point into other chunks)."""
     old, new = batch(4, 4, "old"), batch(5, 6, "new")
-    SegmentStore(tmp_path, create=True).write_segments(old, name="x.mcap")
-    store = SegmentStore(tmp_path, cache_size=0)
+    SegmentStore(store_backend.root, create=True).write_segments(old, name="x.mcap")
+    store = SegmentStore(store_backend.root, cache_size=0)
     assert store.read(old[1].segment_id) == old[1]
-    # Replace x.mcap the way a writer publishes: a new file renamed over the old name.
+    # Replace x.mcap: a new file renamed over the old name (an object overwritten).
     staging = tmp_path / "staging"
     SegmentStore(staging, create=True).write_segments(new, name="x.mcap")
-    os.replace(staging / "x.mcap", tmp_path / "x.mcap")
+    if store_backend.kind == "dir":
+        os.replace(staging / "x.mcap", store_backend.root / "x.mcap")
+    else:
+        store_backend.put_bytes("x.mcap", (staging / "x.mcap").read_bytes())
     assert [r.segment_id for r in store.list_segments()] == [s.segment_id for s in new]
     for seg in new:
         assert store.read(seg.segment_id) == seg
@@ -97,19 +101,17 @@ def test_a_stale_summary_is_ignored(tmp_path):
     assert [read_segment(ref, read_summary(path)) for ref in refs] == new
 
 
-def test_chunk_damage_is_still_caught_with_a_cached_summary(tmp_path):
+def test_chunk_damage_is_still_caught_with_a_cached_summary(store_backend):
     segments = batch(8, 3)
-    SegmentStore(tmp_path, create=True).write_segments(segments, name="d.mcap")
-    path = tmp_path / "d.mcap"
-    store = SegmentStore(tmp_path, cache_size=0)
+    SegmentStore(store_backend.root, create=True).write_segments(segments, name="d.mcap")
+    store = SegmentStore(store_backend.root, cache_size=0)
     ref = store.locate(segments[1].segment_id)
-    index = read_summary(path).summary.chunk_indexes
+    index = read_summary(ref.path).summary.chunk_indexes
     chunk = next(c for c in index if ref.window[0] <= c.message_start_time < ref.window[1])
-    with open(path, "r+b") as f:  # flip one byte inside that chunk's compressed records
-        f.seek(chunk.chunk_start_offset + 60)
-        byte = f.read(1)
-        f.seek(-1, os.SEEK_CUR)
-        f.write(bytes([byte[0] ^ 0xFF]))
+    # Flip one byte inside that chunk's compressed records (same size, same place).
+    data = bytearray(store_backend.get_bytes("d.mcap"))
+    data[chunk.chunk_start_offset + 60] ^= 0xFF
+    store_backend.put_bytes("d.mcap", bytes(data))
     assert store.read(segments[0].segment_id) == segments[0]  # caches the summary
     assert store.summary_cache_info().size == 1
     # Reads with the cached summary still check every chunk's CRC.
