@@ -26,10 +26,10 @@ from pathlib import Path
 import httpx
 import pytest
 from private_postgres import PrivatePostgres, private_postgres_or_skip
-from store_backends import KINDS as STORE_KINDS
-from store_backends import Backend, make_backend
 from sqlalchemy import create_engine, inspect, select, text
 from sqlalchemy.pool import NullPool
+from store_backends import KINDS as STORE_KINDS
+from store_backends import Backend, make_backend
 
 from server import auth
 from server.db import Database

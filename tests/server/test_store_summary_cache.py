@@ -40,7 +40,8 @@ def summary_parses(monkeypatch):
 def test_reads_of_one_file_parse_its_summary_once(store_backend, summary_parses):
     segments = batch(1, 12)
     SegmentStore(store_backend.root, create=True).write_segments(segments, name="a.mcap")
-    store = SegmentStore(store_backend.root, cache_size=0)  # no decoded-segment cache: every get reads
+    # No decoded-segment cache: every get reads.
+    store = SegmentStore(store_backend.root, cache_size=0)
     summary_parses[0] = 0
     for _ in range(2):
         for seg in segments:
