@@ -239,10 +239,12 @@ class TrainConfig:
     service_store: str | None = field(
         default=None,
         metadata=flag(
-            "--rater service: the segment store directory the service replays from", PREFERENCE
+            "--rater service: the segment store (directory or URL) the service replays from",
+            PREFERENCE,
         ),
     )
-    """rater "service": the segment-store directory the service replays segments from."""
+    """rater "service": the segment store the service replays segments from: a directory or
+    an fsspec URL (``s3://…``), as the worker's ``--store``."""
     raters_per_pair: int = field(
         default=1,
         metadata=flag("--rater service: judgements each pair needs, averaged", PREFERENCE),

@@ -12,6 +12,9 @@ read one segment by an indexed time-window seek; cache decoded segments for the 
     for ref in store.list_segments(source="exploration"):
         print(ref.segment_id, ref.meta.length, ref.meta.stats.ret)
     again = store.get(seg.segment_id)          # == seg; .records, .arrays()
+
+``SegmentStore("s3://bucket/prefix")`` (or ``file:///…``, ``memory://…``) is the same store
+at an fsspec URL (:mod:`server.store.objects`).
 """
 
 from server.store.cache import CacheInfo, LRUCache
