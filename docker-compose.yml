@@ -37,6 +37,8 @@ x-fapl-image: &fapl-image
 
 x-fapl-env: &fapl-env
   FAPL_DB_URL: postgresql+psycopg://fapl:${FAPL_DB_PASSWORD:-fapl}@db:5432/fapl
+  # The shared volume below; or a bucket, s3://BUCKET/PREFIX, with s3fs added to the image
+  # (pip install 's3fs>=2024.12') and AWS_* credentials: docs/deploy.md#the-segment-store.
   FAPL_STORE_DIR: /data/store
 
 services:
