@@ -233,17 +233,17 @@ class ObjectDirectory:
         from fsspec.implementations.memory import MemoryFileSystem
 
         self.root = redact_url(url).rstrip("/")
-        shown = self.root if paths_in_errors else "the segment store"
+        where = f"segment store {self.root!r}" if paths_in_errors else "the segment store"
         self._paths_in_errors = paths_in_errors
         try:
             fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
         except ImportError as exc:
             raise ImportError(
-                f"segment store {shown}: its filesystem is an optional package that is not "
-                f"installed ({exc}); for s3:// install s3fs (docs/deploy.md)"
+                f"{where}: its filesystem is an optional package that is not installed "
+                f"({exc}); for s3:// install s3fs (docs/deploy.md)"
             ) from None
         except ValueError as exc:
-            raise ValueError(f"segment store {shown}: not a usable fsspec URL ({exc})") from None
+            raise ValueError(f"{where}: not a usable fsspec URL ({exc})") from None
         self.fs = fs
         self.path = path.rstrip("/") or path
         self._local = isinstance(fs, LocalFileSystem)
@@ -253,7 +253,7 @@ class ObjectDirectory:
         if create:
             fs.makedirs(self.path, exist_ok=True)
         elif not self._exists():
-            raise FileNotFoundError(f"segment store {shown!r} does not exist")
+            raise FileNotFoundError(f"{where} does not exist")
 
     def _exists(self) -> bool:
         if self.fs.isdir(self.path):

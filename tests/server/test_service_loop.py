@@ -80,7 +80,11 @@ def test_a_fapl_job_learns_from_the_services_raters(service, tmp_path):
         preexec_fn=default_sigint,  # Ctrl-C as from a terminal, also in a background job
     )  # fmt: skip
     runs = tmp_path / "runs"
-    store = ("--store", str(store_dir), "--lease", "5", "--heartbeat", "1")
+    # The workers are given the same store as a URL: the trainer publishes through the
+    # object-store code path (upload, read back, exclusive publish) and the service reads
+    # the files it published from its directory.
+    url = f"file://{store_dir}"
+    store = ("--store", url, "--lease", "5", "--heartbeat", "1")
     first = worker(s.base_url, token_file, runs, *store, "--name", "a")
     second = None
     try:
