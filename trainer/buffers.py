@@ -50,6 +50,7 @@ __all__ = [
     "sample_union",
     "handcrafted_reward",
     "crowdnav_reward",
+    "preset_reward",
     "REWARD_FUNCTIONS",
     "reward_function",
 ]
@@ -473,6 +474,14 @@ def crowdnav_reward(env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
     time_step`` if d < ``discomfort_dist``; else 0.
     """
     return _EventReward(env_config, "crowdnav")
+
+
+def preset_reward(env_config: FaplConfig | CrowdNavConfig) -> RewardFn:
+    """The reward the env itself gives on ``env_config``'s preset, over the stored events:
+    :func:`handcrafted_reward` (Eq. 1) on ``fapl``, :func:`crowdnav_reward` on ``crowdnav``
+    (what ``--reward handcrafted`` trains on, so its labels add up to the env's returns and
+    a CrowdNav-preset run is trained on CrowdNav's reward, as its baselines are)."""
+    return _EventReward(env_config, env_config.preset)
 
 
 class _EventReward:

@@ -90,13 +90,14 @@ class TrainConfig:
     reward: str | None = field(
         default=None,
         metadata=flag(
-            "handcrafted (Eq. 1) | entropy (k-NN state entropy) with sac; learnt with fapl / apl",
+            "handcrafted (the preset's env reward: Eq. 1 on fapl) | entropy (k-NN state "
+            "entropy) with sac; learnt with fapl / apl",
             RUN,
             default="handcrafted; fapl / apl: learnt",
         ),
     )
-    """Training reward: "handcrafted" (the env's Eq. 1: collision -0.25, discomfort
-    -0.1 + d/2 below 0.2 m, goal +1) or "entropy" (k-NN state entropy, Eq. 6: Algorithm 1's
+    """Training reward: "handcrafted" (the env's own reward: on the fapl preset Eq. 1,
+    collision -0.25, discomfort -0.1 + d/2 below 0.2 m, goal +1; on crowdnav CrowdNav's) or "entropy" (k-NN state entropy, Eq. 6: Algorithm 1's
     curious exploration) with ``algo="sac"``; "learnt" (the only choice, and the default,
     with "fapl" / "apl"). None: "handcrafted" for "sac"."""
     preset: str = field(default="fapl", metadata=flag("scenario preset: fapl | crowdnav", RUN))

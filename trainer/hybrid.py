@@ -25,9 +25,10 @@ Reading of the paper where it is ambiguous (documented in docs/trainer.md):
   stored: the buffers keep exploration rows unlabelled, as the paper stores EB's
   ``(s_t, a_exploration, s_{t+1})`` triples, until a reward function labels them.
 
-With ``reward="handcrafted"`` (the env's Eq. 1) the same parts are used for a plain SAC
-run seeded with demonstrations: every row -- demonstrations included -- is labelled by
-:func:`trainer.buffers.handcrafted_reward` from its stored events
+With ``reward="handcrafted"`` (the env's own reward: Eq. 1 on ``fapl``, CrowdNav's on
+``crowdnav``) the same parts are used for a plain SAC run seeded with demonstrations: every
+row -- demonstrations included -- is labelled by :func:`trainer.buffers.preset_reward`
+from its stored events
 (:class:`HandcraftedReward`), and every online episode goes to EB (source "policy").
 """
 
@@ -45,7 +46,7 @@ from trainer.buffers import (
     ReplayBatch,
     ReplayBuffer,
     Source,
-    handcrafted_reward,
+    preset_reward,
     sample_union,
 )
 from trainer.demos import Demonstration, load_demonstrations, to_transitions
@@ -167,15 +168,16 @@ def _events(collision, goal, min_distance, terminated, truncated, source, episod
 
 
 class HandcraftedReward:
-    """The env's Eq. 1 as a training reward (:class:`trainer.reward.Reward`): every row's reward is
-    :func:`trainer.buffers.handcrafted_reward` of its stored events (demonstrations too),
-    with the constants of the run's scenario config ``env_config``.
+    """The env's own reward as a training reward (:class:`trainer.reward.Reward`): every row's
+    reward is :func:`trainer.buffers.preset_reward` of its stored events (demonstrations too)
+    with the constants of the run's scenario config ``env_config``: Eq. 1 on the ``fapl``
+    preset, CrowdNav's reward on ``crowdnav``.
     """
 
     name = "handcrafted"
 
     def __init__(self, env_config: FaplConfig | CrowdNavConfig) -> None:
-        self.fn = handcrafted_reward(env_config)
+        self.fn = preset_reward(env_config)
 
     def prepare(self, buffers: Sequence[ReplayBuffer]) -> None:
         """Label every stored row (demonstrations come without a reward)."""

@@ -9,7 +9,7 @@ import torch
 from tiny import tiny_config
 
 from envsim.scenarios import make_config
-from trainer.buffers import ReplayBuffer, Source, handcrafted_reward
+from trainer.buffers import ReplayBuffer, Source, reward_function
 from trainer.checkpoint import load_checkpoint
 from trainer.config import TrainConfig
 from trainer.demos import write_jsonl
@@ -87,8 +87,10 @@ def test_curious_exploration_fills_b_then_eb(tmp_path):
     assert {"charts/entropy_reward", "charts/entropy_raw", "charts/entropy_scale"} <= keys
 
 
-def test_handcrafted_run_labels_every_row_with_eq1(tmp_path):
-    cfg = tiny(tmp_path, reward="handcrafted")
+@pytest.mark.parametrize("preset", ["fapl", "crowdnav"])
+def test_handcrafted_run_labels_every_row_with_its_presets_reward(tmp_path, preset):
+    """Eq. 1 on fapl, CrowdNav's reward on crowdnav: what the env itself returns."""
+    cfg = tiny(tmp_path, reward="handcrafted", preset=preset)
     train(cfg)
     eb = load_checkpoint(cfg.out).buffers["EB"]
     assert eb["has_reward"].all()
@@ -99,9 +101,10 @@ def test_handcrafted_run_labels_every_row_with_eq1(tmp_path):
     rows = slice(0, len(buf))
     np.testing.assert_array_equal(
         eb["rewards"],
-        handcrafted_reward(make_config(cfg.preset, humans=cfg.humans))(
-            None, None, None, buf.events(rows)
-        ),
+        reward_function(
+            "handcrafted" if preset == "fapl" else "crowdnav",
+            make_config(cfg.preset, humans=cfg.humans),
+        )(None, None, None, buf.events(rows)),
     )
     # the labels of online episodes add up to the env's episodic return (Eq. 1 both ways)
     returns = [v for _, k, v in read_metrics(cfg.out) if k == "charts/episodic_return"]
