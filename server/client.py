@@ -509,7 +509,7 @@ class ApiClient:
     # -- workers --------------------------------------------------------------------------
 
     def claim_job(self, worker: str, kind: str | None = None, lease_s: float = 60.0) -> Job | None:
-        """Lease the oldest claimable job (queued, or running with an expired lease)."""
+        """Lease the next claimable job: running with an expired lease, else the oldest queued."""
         body = {"worker": worker, "kind": kind, "lease_s": lease_s}
         job = self._json("POST", "/jobs/claim", json_body=body)["job"]
         return None if job is None else Job.from_json(job)

@@ -14,6 +14,10 @@ its lease has run out the next :func:`claim_job` takes the job over (``running``
 fencing token: a heartbeat or status report naming another attempt is refused (409), so a
 worker that was only slow, not dead, learns it lost the job and never writes over the new
 one's work.
+
+Where a job waits is :mod:`server.job_queue`'s: the ``runs`` table on SQLite, procrastinate's
+queue on PostgreSQL (changed in the same transaction as the run, so the two never disagree).
+A claim takes over a job whose lease ran out before it starts a queued one.
 """
 
 from __future__ import annotations
@@ -21,12 +25,13 @@ from __future__ import annotations
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import or_, select, update
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from server.auth import audit
 from server.db.models import RUN_STATUSES, Query, Run
 from server.errors import Conflict, InvalidInput, NotFound
+from server.job_queue import queue_for
 from server.json_fields import check_json_object
 from server.leases import LEASE_RANGE_S
 
@@ -48,6 +53,7 @@ def create_job(
     run = Run(kind=kind, config=config, status="queued", created_by=actor_id, created_at=now)
     session.add(run)
     session.flush()
+    queue_for(session).enqueue(session, run)
     audit(session, actor_id, "job.create", f"run:{run.id}", {"kind": kind}, now)
     return run
 
@@ -81,6 +87,7 @@ def cancel_job(session: Session, run_id: int, *, actor_id: int, now: datetime) -
         raise Conflict(
             f"job {run_id} is {run.status}; only queued or running jobs can be cancelled"
         )
+    queue_for(session).finish(session, run, "cancelled")
     run.status, run.finished_at, run.lease_expires_at = "cancelled", now, None
     withdrawn = session.execute(
         update(Query)
@@ -107,30 +114,19 @@ def claim_job(
     kind: str | None = None,
     lease_s: float = DEFAULT_LEASE_S,
 ) -> Run | None:
-    """Lease the oldest claimable job (of ``kind``, if given) to ``worker``; None if none.
+    """Lease the next claimable job (of ``kind``, if given) to ``worker``; None if none.
 
-    Claimable: queued, or running with a lease that ran out (its worker stopped sending
-    heartbeats) -- a takeover, audited as such, with ``attempt`` + 1. On PostgreSQL
-    ``FOR UPDATE SKIP LOCKED`` lets several workers claim at once without ever getting the
-    same job.
+    Claimable: running with a lease that ran out (its worker stopped sending heartbeats) --
+    a takeover, oldest first, audited as such, with ``attempt`` + 1 -- else the oldest
+    queued job (:mod:`server.job_queue` picks it). On PostgreSQL ``FOR UPDATE SKIP LOCKED``
+    (the runs table's, and procrastinate's fetch) lets several workers claim at once
+    without ever getting the same job.
     """
     worker = worker.strip()
     if not worker:
         raise InvalidInput("worker name is empty: expected e.g. the host and process id")
     lease = _lease(lease_s)
-    expired = (Run.status == "running") & (
-        Run.lease_expires_at.is_(None) | (Run.lease_expires_at < now)
-    )
-    stmt = (
-        select(Run)
-        .where(or_(Run.status == "queued", expired))
-        .order_by(Run.id)
-        .limit(1)
-        .with_for_update(skip_locked=True)
-    )
-    if kind is not None:
-        stmt = stmt.where(Run.kind == kind)
-    run = session.execute(stmt).scalar_one_or_none()
+    run = queue_for(session).next_job(session, kind=kind, now=now)
     if run is None:
         return None
     previous = run.worker if run.status == "running" else None
@@ -215,6 +211,9 @@ def update_status(
         )
     if run.status == "queued":
         run.started_at = now
+        queue_for(session).started_outside(session, run)
+    if status in FINAL:
+        queue_for(session).finish(session, run, status)
     run.status = status
     if message is not None:
         run.message = message

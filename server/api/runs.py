@@ -160,9 +160,9 @@ def report_status(
     ),
 )
 def claim(body: schemas.ClaimIn, user: OperatorUser, ctx: Ctx) -> Response:
-    """A trainer worker leases the oldest queued job -- or a running one whose lease ran out
-    (its worker died; ``attempt`` grows) -- for ``lease_s`` seconds, or gets null. If the
-    answer cannot be built, the claim is rolled back: the job stays as it was."""
+    """A trainer worker leases a running job whose lease ran out (its worker died;
+    ``attempt`` grows), else the oldest queued one, for ``lease_s`` seconds, or gets null.
+    If the answer cannot be built, the claim is rolled back: the job stays as it was."""
     now = ctx.clock()
 
     def write(session) -> Response:

@@ -39,6 +39,12 @@ def _quiet_alembic() -> Iterator[None]:
         logger.setLevel(level)
 
 
+def include_name(name: str | None, type_: str, parent_names: object) -> bool:
+    """Alembic's comparison filter: procrastinate's tables (the job queue on PostgreSQL,
+    applied by migration 0004 from procrastinate's own SQL) are not fapl's models."""
+    return not (type_ == "table" and (name or "").startswith("procrastinate_"))
+
+
 def _config() -> Config:
     cfg = Config()
     cfg.set_main_option("script_location", str(Path(server.migrations.__file__).parent))

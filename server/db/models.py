@@ -26,6 +26,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     CheckConstraint,
     DateTime,
@@ -131,6 +132,9 @@ class Run(Base):
     (``heartbeat_at``, ``progress``). A job whose lease ran out (a dead worker) is claimed
     again by the next worker; ``attempt`` counts the claims and fences the old worker out:
     its heartbeats and status reports name a stale attempt and are refused.
+
+    On PostgreSQL the job also waits in procrastinate's queue: ``queue_job_id`` is its
+    procrastinate job (``server.job_queue``); NULL on SQLite, where this table is the queue.
     """
 
     __tablename__ = "runs"
@@ -138,6 +142,7 @@ class Run(Base):
         CheckConstraint(_in("status", RUN_STATUSES), name="status"),
         Index("ix_runs_status_id", "status", "id"),
         Index("ix_runs_status_lease", "status", "lease_expires_at"),
+        Index("ix_runs_queue_job_id", "queue_job_id", unique=True),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -154,6 +159,7 @@ class Run(Base):
     heartbeat_at: Mapped[datetime | None] = mapped_column()
     lease_expires_at: Mapped[datetime | None] = mapped_column()
     progress: Mapped[float | None] = mapped_column(Float)
+    queue_job_id: Mapped[int | None] = mapped_column(BigInteger)
 
 
 class Segment(Base):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from alembic import context
 
+from server.db.migrate import include_name
 from server.db.models import Base
 
 target_metadata = Base.metadata
@@ -28,6 +29,7 @@ def run_migrations_online() -> None:
         # SQLite cannot ALTER most constraints in place; batch mode rebuilds the table.
         render_as_batch=connection.dialect.name == "sqlite",
         compare_type=True,
+        include_name=include_name,
     )
     with context.begin_transaction():
         context.run_migrations()

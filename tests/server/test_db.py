@@ -14,10 +14,13 @@ from sqlalchemy.exc import IntegrityError, StatementError
 
 from server.db import Database, check_schema, current_revision, head_revision, upgrade
 from server.db.engine import normalise_url
+from server.db.migrate import include_name
 from server.db.models import AuditLog, Base, Judgement, Query, Rater, Segment
 from server.errors import SchemaNotReady
 
 T0 = datetime(2026, 1, 1, tzinfo=UTC)
+# procrastinate's tables (PostgreSQL's job queue) are in the database but not in the models.
+COMPARE = {"compare_type": True, "include_name": include_name}
 
 
 def _seed(db: Database) -> tuple[int, int, int]:
@@ -59,9 +62,7 @@ def test_migrations_create_exactly_the_models(db_url, tables):
         check_schema(db)
         assert tables(db) >= {t.name for t in Base.metadata.sorted_tables}
         with db.engine.connect() as conn:
-            diff = compare_metadata(
-                MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
-            )
+            diff = compare_metadata(MigrationContext.configure(conn, opts=COMPARE), Base.metadata)
         assert diff == []
     finally:
         db.dispose()
@@ -71,9 +72,7 @@ def test_the_migration_sql_script_builds_the_same_schema(database, fapl_cli):
     """The fixtures' databases come from the rendered SQL script (`fapl db upgrade --sql`)."""
     check_schema(database)
     with database.engine.connect() as conn:
-        diff = compare_metadata(
-            MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
-        )
+        diff = compare_metadata(MigrationContext.configure(conn, opts=COMPARE), Base.metadata)
     assert diff == []
     out = fapl_cli("db", "upgrade", "--sql", "--db", database.url.render_as_string(False))
     assert out.returncode == 0, out.stderr

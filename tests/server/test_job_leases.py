@@ -1,6 +1,6 @@
 """Job leases through the API, on SQLite and PostgreSQL: heartbeats renew, a dead worker's
-job is taken over after its lease runs out, the old attempt is fenced out, cancel reaches
-the worker at its next heartbeat."""
+job is taken over after its lease runs out (before a queued job starts), the old attempt is
+fenced out, cancel reaches the worker at its next heartbeat."""
 
 from __future__ import annotations
 
@@ -97,3 +97,16 @@ def test_lease_and_progress_bounds_are_checked(api):
     assert beat(api, op, 999, "w1", 1).status_code == 404
     rater = api.add_rater("r")
     assert beat(api, rater, job["id"], "w1", 1).status_code == 403
+
+
+def test_a_takeover_comes_before_a_queued_job(api):
+    """A dead worker's job resumes before a newer one starts (on both backends alike)."""
+    op = api.add_rater("op", "operator")
+    old = api.client.post(f"{V}/jobs", json={"kind": "sac"}, headers=op).json()
+    claim(api, op, "w1", lease_s=30)
+    newer = api.client.post(f"{V}/jobs", json={"kind": "sac"}, headers=op).json()
+    api.clock.advance(31)
+    taken = claim(api, op, "w2")
+    assert taken["id"] == old["id"] and taken["attempt"] == 2
+    assert claim(api, op, "w3")["id"] == newer["id"]
+    assert claim(api, op, "w4") is None
