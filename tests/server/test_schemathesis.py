@@ -196,6 +196,8 @@ def _reset(fuzz: Fuzzed) -> None:
             s.execute(delete(table))
         s.execute(delete(Rater).where(Rater.id != admin))
         if s.bind.dialect.name == "postgresql":
+            # The runs' procrastinate jobs (the job queue, server.job_queue) go with them.
+            s.execute(text("DELETE FROM procrastinate_jobs"))
             # Sequences outlive DELETE: restart them, so every scenario sees the same ids
             # (SQLite reuses max(id) + 1 by itself).
             for table in Base.metadata.sorted_tables:
