@@ -803,24 +803,43 @@ def progress(session: Conn, rater_id: int, *, now: datetime) -> Progress:
 
 
 # The next few queries :rater_id would be given (best first), read without locking anything:
-# what a UI may prefetch while the rater judges the pair they hold.
+# what a UI may prefetch (and show) while the rater judges the pair they hold.
 _UPCOMING = (
-    select(Query.segment_a_id, Query.segment_b_id)
+    select(Query.id, Query.segment_a_id, Query.segment_b_id)
     .where(*_eligible(), Query.is_gold == bindparam("p_gold", type_=Boolean()))
     .order_by(Query.priority.desc(), Query.id.asc())
     .limit(bindparam("p_limit", type_=Integer()))
 )
 
 
-def upcoming_segments(session: Session, rater_id: int, *, now: datetime, limit: int) -> list[str]:
-    """Segment ids of the pairs ``rater_id`` would most likely be given next, after the one
-    they hold: the best ``limit`` eligible ordinary pairs and the best gold one, in that
-    order, without duplicates. A hint for prefetching only: nothing is leased or locked, and
-    by the time the rater asks, another rater may have taken any of them."""
-    out: dict[str, None] = {}
-    for gold, n in ((False, limit), (True, 1)):
+@dataclass(frozen=True)
+class Upcoming:
+    """A pair a rater would likely be given (nothing leased): ids in DB order (A, B) and the
+    display order the rater would see it in."""
+
+    query_id: int
+    segment_a_id: str
+    segment_b_id: str
+    display_order: str
+
+
+def upcoming_pairs(
+    session: Session, rater_id: int, *, now: datetime, limit: int, gold_rate: float = 0.0
+) -> list[Upcoming]:
+    """The pairs ``rater_id`` would most likely be given next, after the one they hold: the
+    best ``limit`` eligible ordinary pairs and, at a ``gold_rate`` above 0, the best gold
+    one. The pair of the kind the rater's next turn asks for (as :func:`next_pair` counts
+    turns) comes first: it is what :func:`next_pair` leases next unless another rater takes
+    it meanwhile. A hint for prefetching only: nothing is leased or locked."""
+    conn = _connection(session)
+    kinds: list[tuple[bool, int]] = [(False, limit)]
+    if gold_rate > 0:
+        n_assigned = _N_ASSIGNED.scalar(conn, {"p_rater": rater_id})
+        gold_first = is_gold_turn(n_assigned + 1, gold_rate)
+        kinds = [(True, 1), (False, limit)] if gold_first else [(False, limit), (True, 1)]
+    out = []
+    for gold, n in kinds:
         params = {"p_rater": rater_id, "p_now": now, "p_gold": gold, "p_limit": n}
-        for a, b in session.execute(_UPCOMING, params):
-            out.setdefault(a)
-            out.setdefault(b)
-    return list(out)
+        for q, a, b in session.execute(_UPCOMING, params):
+            out.append(Upcoming(q, a, b, display_order_for(q, rater_id)))
+    return out

@@ -54,6 +54,7 @@ __all__ = [
     "TRANSIENT",
     "Me",
     "SegmentRef",
+    "PairHint",
     "Pair",
     "Judgement",
     "Progress",
@@ -197,6 +198,23 @@ class Pair:
             leased_at=_time(d["leased_at"]),
             expires_at=_time(d["expires_at"]),
         )
+
+
+@dataclass(frozen=True)
+class PairHint:
+    """A pair you would likely be given next (``GET /pairs/upcoming``; nothing leased):
+    segment ids in DB order, shown in ``display_order``."""
+
+    query_id: int
+    display_order: str
+    segment_a: str
+    segment_b: str
+
+    def shown(self) -> tuple[str, str]:
+        """(left, right) segment ids as the rater would see them."""
+        if self.display_order == "AB":
+            return self.segment_a, self.segment_b
+        return self.segment_b, self.segment_a
 
 
 @dataclass(frozen=True)
@@ -405,9 +423,10 @@ class ApiClient:
         """Skip a leased pair; False if there was no live lease to release."""
         return bool(self._json("POST", f"/pairs/{query_id}/release")["released"])
 
-    def upcoming(self, limit: int = 2) -> list[str]:
-        """Segment ids of the pairs you would likely get next (a hint for prefetching)."""
-        return list(self._json("GET", "/pairs/upcoming", params={"limit": limit})["segments"])
+    def upcoming_pairs(self, limit: int = 2) -> list[PairHint]:
+        """The pairs you would likely get next, the likeliest first (nothing is leased)."""
+        d = self._json("GET", "/pairs/upcoming", params={"limit": limit})
+        return [PairHint(**p) for p in d["pairs"]]
 
     def progress(self) -> Progress:
         d = self._json("GET", "/me/progress")

@@ -140,20 +140,47 @@ def progress(user: RaterUser, ctx: Ctx) -> schemas.Progress:
     )
 
 
+class UpcomingPair(BaseModel):
+    query_id: int
+    display_order: schemas.DisplayOrder = Field(description="the order you would see it in")
+    segment_a: str = Field(description="segment id (DB order)")
+    segment_b: str = Field(description="segment id (DB order)")
+
+
 class Upcoming(BaseModel):
     segments: list[str] = Field(
         description="segment ids of the pairs you would most likely be given next (a hint "
         "for prefetching their replay; nothing is leased)"
     )
+    pairs: list[UpcomingPair] = Field(
+        description="those pairs, the one POST /pairs/next would most likely lease you "
+        "next first (unless another rater takes it meanwhile; nothing is leased)"
+    )
 
 
 @router.get("/pairs/upcoming", response_model=Upcoming)
 def upcoming(user: RaterUser, ctx: Ctx, limit: limit_param(10) = 2) -> Upcoming:
-    """The segments of the next pairs you would likely get after the one you hold, so a UI
-    can fetch their replay while you judge (the web UI's prefetch)."""
+    """The next pairs you would likely get after the one you hold, so a UI can fetch their
+    replay while you judge, and show the first one as soon as you answered (the web UI's
+    prefetch): the best ``limit`` ordinary pairs and, where gold pairs are mixed in, the
+    best gold one; the one your next turn asks for first."""
     with ctx.db.read() as session:
-        ids = assignment.upcoming_segments(session, user.id, now=ctx.clock(), limit=limit)
-    return Upcoming(segments=ids)
+        ups = assignment.upcoming_pairs(
+            session, user.id, now=ctx.clock(), limit=limit, gold_rate=ctx.settings.gold_rate
+        )
+    segments = dict.fromkeys(s for u in ups for s in (u.segment_a_id, u.segment_b_id))
+    return Upcoming(
+        segments=list(segments),
+        pairs=[
+            UpcomingPair(
+                query_id=u.query_id,
+                display_order=u.display_order,
+                segment_a=u.segment_a_id,
+                segment_b=u.segment_b_id,
+            )
+            for u in ups
+        ],
+    )
 
 
 @router.get(

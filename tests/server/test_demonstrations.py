@@ -105,3 +105,40 @@ def test_upcoming_names_the_segments_of_the_next_pairs_without_leasing(api, snap
     api.judge(h, first)
     nxt = api.next_pair(h)
     assert {nxt["segment_a"]["id"], nxt["segment_b"]["id"]} <= set(up["segments"])
+
+
+def test_upcoming_names_first_the_pair_the_next_turn_leases(make_api, snapshot):
+    # Gold rate 0.5: the turns alternate ordinary, gold, ordinary, gold ... so the pair
+    # named first is of the kind the rater's next turn asks for, each time.
+    api = make_api(gold_rate=0.5)
+    segs = api.add_segments(12)
+    api.add_queries(
+        [
+            {"segment_a": segs[2 * i], "segment_b": segs[2 * i + 1], "priority": -i}
+            | ({"is_gold": True, "gold_preference": 1.0} if i % 2 else {})
+            for i in range(6)
+        ]
+    )
+    h = api.add_rater("guess")
+    for _ in range(5):
+        before = snapshot(api.database)
+        up = api.client.get(f"{V}/pairs/upcoming", params={"limit": 2}, headers=h).json()
+        assert snapshot(api.database) == before  # a hint: nothing leased
+        first = up["pairs"][0]
+        pair = api.next_pair(h)
+        assert (pair["query_id"], pair["display_order"]) == (
+            first["query_id"],
+            first["display_order"],
+        )
+        assert (pair["segment_a"]["id"], pair["segment_b"]["id"]) == (
+            first["segment_a"],
+            first["segment_b"],
+        )
+        assert set(up["segments"]) == {
+            s for p in up["pairs"] for s in (p["segment_a"], p["segment_b"])
+        }
+        assert api.judge(h, pair).status_code == 201
+    assert (
+        api.client.get(f"{V}/pairs/upcoming", headers=h).json()["pairs"][0]["query_id"]
+        == (api.next_pair(h)["query_id"])
+    )
