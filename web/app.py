@@ -128,6 +128,8 @@ class WebApp:
         self._lock = threading.Lock()
         # rater id -> (query id, when to release it, the ApiClient to do it with)
         self._pending_release: dict[int, tuple[int, float, ApiClient]] = {}
+        # rater id -> the session of a closed tab whose answer is still on its way
+        self._settling: dict[int, LabelSession] = {}
         self._stop = threading.Event()
         self._seeds = np.random.default_rng(seed)  # tele-op scenarios: passed in, reproducible
         self._seed_lock = threading.Lock()
@@ -240,7 +242,9 @@ class WebApp:
         if me.has_role("admin"):
             with tabs.add_tab("Admin"):
                 tab.extras.append(AdminTab(client, tab.api, self.executor, self.public_url))
-        self.executor.submit(tab.label.start).add_done_callback(_report)
+        with self._lock:  # a reload: the answer the closed tab still stores comes first
+            before = self._settling.pop(me.id, None)
+        self.executor.submit(tab.label.start, before).add_done_callback(_report)
 
     def _on_disconnect(self, client) -> None:
         with self._lock:
@@ -251,7 +255,22 @@ class WebApp:
             close = getattr(part, "close", None)
             if close is not None:
                 close()
-        held = tab.label.held_pair() if tab.label is not None else None
+        label = tab.label
+        if label is not None and not label.idle.is_set():
+            # An answer is on its way: it is still stored (and retried), then the client is
+            # closed; a reload of this rater waits for it (LabelSession.start).
+            with self._lock:
+                self._settling[tab.me.id] = label
+
+            def settled(label=label, api=tab.api, rater_id=tab.me.id) -> None:
+                with self._lock:
+                    if self._settling.get(rater_id) is label:
+                        del self._settling[rater_id]
+                api.close()
+
+            label.close(settled)
+            return
+        held = label.held_pair() if label is not None else None
         if held is None:
             tab.api.close()
             return

@@ -2,9 +2,11 @@
 
 States: ``loading`` (asking for a pair) → ``watching`` (a pair is shown; the answers are
 live) → ``submitting`` (an answer is on its way; further answers are refused with a word)
-→ ``loading`` again once the server has stored it. ``empty``: nothing waits for this
-rater; the app polls and the next pair appears by itself. ``stopped``: the token no longer
-works (revoked); nothing more is sent.
+→ ``loading`` again once the server has stored it. ``pending``: the answer is on its way
+and the pair likely to come next is already shown (see below); its answers go live once
+the answer before is stored and the pair leased. ``empty``: nothing waits for this rater;
+the app polls and the next pair appears by itself. ``stopped``: the token no longer works
+(revoked); nothing more is sent.
 
 A judgement counts (and the page says "stored") only after the API answered 2xx. A failed
 connection or a 5xx is retried, with the same body, until it is stored or refused: the API
@@ -13,7 +15,14 @@ is no longer yours, the query was withdrawn) says so in the page and moves on; n
 stored for it.
 
 While a pair is shown, the replays of the pairs likely to come next (``GET /pairs/upcoming``)
-are fetched into the app's segment cache, so the next pair is drawn at once.
+are fetched into the app's segment cache. When the rater answers, the likeliest one is
+drawn at once, before the answer is stored (state ``pending``): the answer is stored, then
+the next pair leased. The lease is almost always that pair; then it simply goes live. If
+another rater took it meanwhile, the pair the lease names replaces it, with a word.
+
+A tab that closes while an answer is on its way still stores it (retrying as above) and
+leases nothing more; a reload of the same rater waits for that (:meth:`LabelSession.start`)
+so it resumes after the stored answer, not before it.
 
 The answer is mapped from display order to DB order by :func:`server.client.label_for`.
 """
@@ -34,6 +43,7 @@ from server.client import (
     Conflict,
     NotFound,
     Pair,
+    PairHint,
     Unauthorized,
 )
 from web.playback import SPEEDS, Playback
@@ -50,6 +60,8 @@ PREFETCH_PAIRS = 2  # ordinary pairs whose replay is fetched ahead (plus the nex
 #: Answers sooner than this after a pair appeared are ignored (with a word): a double
 #: keypress must not judge the next pair unseen.
 MIN_WATCH_SECONDS = 0.3
+#: How long a new tab waits for the answer a closed tab of the same rater still stores.
+SETTLE_SECONDS = 10.0
 
 
 class LabelSession:
@@ -82,6 +94,16 @@ class LabelSession:
         self.next_poll = 0.0
         self.last_note = ""
         self.suspended = False  # True while the tab drives (web.teleop): the pair is hidden
+        self.shown: int | None = None  # the query id on screen (leased or pending)
+        self.sending: int | None = None  # the query id whose answer is on its way
+        # The likeliest next pair with both replays fetched (display order), and the
+        # number of the pair it was fetched after (self._generation).
+        self._next: tuple[PairHint, list, list] | None = None
+        self._generation = 0
+        self.closed = False  # the tab is gone: store what is on its way, lease nothing
+        self._then: Callable[[], None] | None = None  # run once settled after closing
+        self.idle = threading.Event()  # set while no answer is on its way
+        self.idle.set()
         self.scene = PairScene(client.scene)
         self._build_gui()
 
@@ -143,9 +165,9 @@ class LabelSession:
         )
         if self.state == "empty":
             return f"**No pairs right now.** New ones appear here by themselves.  \n{counts}"
-        if self.pair is None:
+        if self.shown is None:
             return f"Loading a pair ...  \n{counts}"
-        return f"**Pair {self.pair.query_id}** — which robot moves better among people?  \n{counts}"
+        return f"**Pair {self.shown}** — which robot moves better among people?  \n{counts}"
 
     def _set_answers_enabled(self, enabled: bool) -> None:
         for b in (self.b_left, self.b_right, self.b_equal, self.b_skip):
@@ -153,8 +175,12 @@ class LabelSession:
 
     # -- pairs ----------------------------------------------------------------------------
 
-    def start(self) -> None:
-        """Show the pair this rater holds or the next one (called once connected)."""
+    def start(self, after: LabelSession | None = None) -> None:
+        """Show the pair this rater holds or the next one (called once connected).
+        ``after``: a closed tab's session of the same rater (a reload): its answer on the
+        way is stored first (up to :data:`SETTLE_SECONDS`)."""
+        if after is not None:
+            after.idle.wait(SETTLE_SECONDS)
         try:
             self.total = self.api.progress().judged
         except Unauthorized:
@@ -163,10 +189,12 @@ class LabelSession:
         self.load_next()
 
     def load_next(self) -> None:
-        """Lease the next pair and draw it, or show that none waits."""
+        """Lease the next pair and draw it (unless it is the pair already shown while the
+        answer before was stored), or show that none waits."""
         try:
             pair = self.api.next_pair()
-            if pair is not None:
+            steps = None
+            if pair is not None and not self._is_shown(pair):
                 left, right = pair.shown()
                 steps = self._fetch(left.id, right.id)
         except Unauthorized:
@@ -175,42 +203,78 @@ class LabelSession:
         except (ApiError, ApiUnreachable) as exc:
             log.warning("rater %s: could not load a pair: %s", self.api.base_url, exc)
             with self.lock:
-                self.state, self.pair = "empty", None
+                self.state, self.pair, self.shown = "empty", None, None
+                self.scene.set_visible(False)
                 self.next_poll = self._clock() + POLL_SECONDS
                 self._say(f"Could not load a pair ({exc}); trying again in a moment.")
                 self.status.content = self._status_text()
+            self._settle()
             return
         with self.lock, self.client.atomic():
+            guessed = self.shown if self.state == "pending" else None
             if pair is None:
-                self.state, self.pair, self.playback = "empty", None, None
+                self.state, self.pair, self.playback, self.shown = "empty", None, None, None
                 self.next_poll = self._clock() + POLL_SECONDS
                 self.scene.set_visible(False)
                 self._set_answers_enabled(False)
-            else:
-                duration = self.scene.show(*steps)
-                self.scene.set_visible(not self.suspended)
+            elif steps is None:  # drawn already, while the answer before was stored
                 self.pair = pair
-                self.playback = Playback(
-                    duration=duration, speed=self._speed_value(), loop=self.loop.value
-                )
-                self.slider.max = max(duration, 0.05)
-                self.slider.value = 0.0
-                self.shown_at = self._clock()
                 self.state = "watching"
                 self._set_answers_enabled(True)
+            else:
+                self._present(pair.query_id, steps)
+                self.pair = pair
+                self.state = "watching"
+                self._set_answers_enabled(True)
+            self._next = None  # the next prefetch finds the pair after this one
+            if guessed is not None and (pair is None or pair.query_id != guessed):
+                self._say(
+                    f"{self.last_note} Pair {guessed} went to other raters meanwhile"
+                    + ("." if pair is None else f"; here is pair {pair.query_id}.")
+                )
             self.status.content = self._status_text()
+        self._settle()
         self._executor.submit(self._refresh_counts)
         if pair is not None:
-            self._executor.submit(self._prefetch)
+            self._executor.submit(self._prefetch, self._generation)
 
-    def _prefetch(self) -> None:
+    def _is_shown(self, pair: Pair) -> bool:
+        """Whether ``pair`` is what the screen shows already (pending, in its order)."""
+        with self.lock:
+            hint = self._next[0] if self._next is not None else None
+            return (
+                self.state == "pending"
+                and self.shown == pair.query_id
+                and hint is not None
+                and hint.query_id == pair.query_id
+                and hint.display_order == pair.display_order
+            )
+
+    def _present(self, query_id: int, steps: tuple[list, list]) -> None:
+        """Draw a pair (its steps in display order) from its start; under the lock, in
+        ``client.atomic()``."""
+        duration = self.scene.show(*steps)
+        self.scene.set_visible(not self.suspended)
+        self.shown = query_id
+        self._generation += 1
+        self.playback = Playback(duration=duration, speed=self._speed_value(), loop=self.loop.value)
+        self.slider.max = max(duration, 0.05)
+        self.slider.value = 0.0
+        self.shown_at = self._clock()
+
+    def _prefetch(self, generation: int) -> None:
         """Fetch the replay of the pairs likely to come next, while the rater judges this
-        one: when the answer is stored, the next pair is drawn from the cache at once."""
+        one; the likeliest is kept to be shown the moment the rater answers."""
         try:
-            for segment_id in self.api.upcoming(PREFETCH_PAIRS):
-                if self.state == "stopped":
+            hints = self.api.upcoming_pairs(PREFETCH_PAIRS)
+            for i, hint in enumerate(hints):
+                if self.state == "stopped" or self.closed:
                     return
-                self._steps_of(self.api, segment_id)
+                left, right = (self._steps_of(self.api, sid) for sid in hint.shown())
+                if i == 0:
+                    with self.lock:
+                        if generation == self._generation and self.state == "watching":
+                            self._next = (hint, left, right)
         except (ApiError, ApiUnreachable) as exc:
             log.info("prefetch failed (the next pair is fetched when it comes): %s", exc)
 
@@ -242,8 +306,8 @@ class LabelSession:
     def choose(self, choice: Choice) -> None:
         """The rater's answer about the pair as shown (a button or hotkey 1 / 2 / 3)."""
         with self.lock:
-            if self.state == "submitting":
-                self._say(f"Your answer to pair {self.pair.query_id} is being stored; one moment.")
+            if self.state in ("submitting", "pending"):
+                self._say(f"Your answer to pair {self.sending} is being stored; one moment.")
                 return
             if self.state != "watching" or self.pair is None:
                 self._say(
@@ -259,10 +323,20 @@ class LabelSession:
                     "key press was ignored)."
                 )
                 return
-            self.state = "submitting"
             pair = self.pair
             ms = int(watched * 1000)
-            self._set_answers_enabled(False)
+            self.state, self.sending, self.pair = "submitting", pair.query_id, None
+            self.idle.clear()
+            with self.client.atomic():
+                self._set_answers_enabled(False)
+                nxt, self._next = self._next, None
+                if nxt is not None and nxt[0].query_id != pair.query_id and not self.closed:
+                    # The likeliest next pair, at once: its answers wait for the lease.
+                    self._present(nxt[0].query_id, (nxt[1], nxt[2]))
+                    self._next = nxt
+                    self.state = "pending"
+                    self.status.content = self._status_text()
+                self._say(f"Storing your answer to pair {pair.query_id} ...")
         self._store(pair, choice, ms)
 
     def _store(self, pair: Pair, choice: Choice, ms: int) -> None:
@@ -271,9 +345,9 @@ class LabelSession:
         except (Conflict, NotFound) as exc:
             self._say(
                 f"Pair {pair.query_id} was no longer yours to judge ({exc.detail}). Nothing "
-                "was stored for it; here is the next one."
+                "was stored for it."
             )
-            self.load_next()
+            self._after_answer()
             return
         except Unauthorized:
             self._stop()
@@ -281,7 +355,7 @@ class LabelSession:
         except (ApiUnreachable, ApiError) as exc:
             if isinstance(exc, ApiError) and exc.status < 500:
                 self._say(f"The service refused the answer ({exc.detail}); nothing was stored.")
-                self.load_next()
+                self._after_answer()
                 return
             why = (
                 "Could not reach the service"
@@ -297,9 +371,20 @@ class LabelSession:
         with self.lock:
             self.labelled += 1
             self.total += 1
-            self.pair = None
-            self.state = "loading"
             self._say(f"Stored ✓ pair {j.query_id}: {CHOICE_TEXT[choice]}.")
+        self._after_answer()
+
+    def _after_answer(self) -> None:
+        """The answer on its way is settled (stored or refused): lease the next pair, unless
+        the tab is gone."""
+        with self.lock:
+            self.sending = None
+            closed = self.closed
+            if closed or self.state == "submitting":
+                self.state = "loading"  # (closed: the pair shown ahead is nobody's)
+        if closed:
+            self._settle()
+            return
         self.load_next()
 
     def _retry_later(self, pair: Pair, choice: Choice, ms: int) -> None:
@@ -326,13 +411,35 @@ class LabelSession:
 
     def _stop(self) -> None:
         with self.lock:
-            self.state, self.pair = "stopped", None
+            self.state, self.pair, self.shown, self.sending = "stopped", None, None, None
+            self.scene.set_visible(False)
             self._set_answers_enabled(False)
             self._say(
                 "**Your access no longer works** (the invite was revoked or has expired). "
                 "Nothing more is sent; ask the person who invited you for a new link."
             )
             self.status.content = "Labelling stopped."
+        self._settle()
+
+    def _settle(self) -> None:
+        """No answer is on its way any more (unless one still is): run what waited for it."""
+        with self.lock:
+            if self.state in ("submitting", "pending"):
+                return
+            self.idle.set()
+            then = None
+            if self.closed:
+                then, self._then = self._then, None
+        if then is not None:
+            then()
+
+    def close(self, then: Callable[[], None]) -> None:
+        """The tab is gone: an answer on its way is still stored, nothing more is leased;
+        ``then`` runs once that is settled (at once if nothing is on its way)."""
+        with self.lock:
+            self.closed = True
+            self._then = then
+        self._settle()
 
     # -- playback -------------------------------------------------------------------------
 
@@ -378,8 +485,9 @@ class LabelSession:
         with self.lock:
             p = self.playback
             # Only while the rater watches: once an answer is on its way, the browser's
-            # next frame should be the next pair, not more of this one.
-            if self.state != "watching" or p is None:
+            # next frame should be the next pair, not more of this one (pending: the next
+            # pair is the one shown, and plays).
+            if self.state not in ("watching", "pending") or p is None:
                 return
             if p.advance(wall_seconds):
                 self._draw_locked(sync_slider=True)
@@ -397,7 +505,7 @@ class LabelSession:
         """Hide the pair while the tab drives the robot; show it again afterwards."""
         with self.lock:
             self.suspended = suspended
-            self.scene.set_visible(not suspended and self.pair is not None)
+            self.scene.set_visible(not suspended and self.shown is not None)
 
     def held_pair(self) -> int | None:
         """The query id of the pair this tab shows and holds, if any."""

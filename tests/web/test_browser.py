@@ -61,6 +61,17 @@ def wait_text(page, text: str, timeout: float = 15) -> None:
     )
 
 
+def lease_of(rater, query_id: int, timeout: float = 10):
+    """The pair ``rater`` holds, once it is ``query_id``: the page shows the likeliest next
+    pair the moment an answer is given, and leases it once the answer is stored."""
+    deadline = time.monotonic() + timeout
+    while True:
+        current = rater.progress().current
+        if (current is not None and current.query_id == query_id) or time.monotonic() > deadline:
+            return current
+        time.sleep(0.05)
+
+
 def stored(service) -> dict[int, list[dict]]:
     """query id -> the judgements stored for it (read as the trainer reads them)."""
     rows, _ = service.client().judgements()
@@ -85,9 +96,9 @@ def test_a_rater_labels_ten_pairs_by_keyboard_alone(service, ui, pages, seed_pai
     shown = None
     for choice in choices:
         shown = wait_pair(page, not_id=shown)
-        held = rater.progress().current
-        assert held is not None and held.query_id == shown
-        expected[shown] = label_for(choice, held.display_order)
+        lease = lease_of(rater, shown)
+        assert lease is not None and lease.query_id == shown
+        expected[shown] = label_for(choice, lease.display_order)
         answer(page, choice)
     wait_text(page, "10 labelled this session")
     got = stored(service)
