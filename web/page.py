@@ -19,8 +19,22 @@ The script does what viser's client cannot be asked to do:
    not.
 4. **Software WebGL.** Where the browser has no GPU and draws WebGL on its CPU
    (SwiftShader, llvmpipe), the scene's canvas is created without multisampling
-   (``antialias: false``): on a CPU it is a good part of every frame's cost. A browser
-   with a GPU gets viser's canvas unchanged.
+   (``antialias: false``) and drawn at :data:`SOFTWARE_DPR` device pixels per CSS pixel
+   (viser's own ``fixedDpr`` setting, which the script adds to the page's address before
+   viser's client reads it): on a CPU, multisampling and the pixel count are most of every
+   frame's cost, and while the browser draws a frame its page can do nothing else (not
+   even take the next pair from the socket). viser's adaptive resolution, which otherwise
+   lowers the resolution step by step to a fifth while frames are slow, is off then: the
+   view stays as sharp as :data:`SOFTWARE_DPR` makes it. An address that names
+   ``fixedDpr`` itself keeps its value. A browser with a GPU gets viser's canvas unchanged.
+
+5. **Messages at once.** viser's client receives the socket's messages in a web worker,
+   which hands them to the page at the pace the server sent them (it smooths animation):
+   a message that follows close on others was held back by up to ~100 ms, the next pair
+   after a judgement among them. The script gives that worker (only the one whose code
+   handles viser's ``message_batch``) timers whose short delays (under 1 s: the pacing)
+   are 0; its connection timeouts are kept. Messages keep their order (the worker hands
+   them over one at a time).
 
 Everything else is viser's client exactly as its wheel ships it (one self-contained
 ``index.html``, which loads nothing from outside the machine).
@@ -37,12 +51,21 @@ from pathlib import Path
 import viser
 import viser.infra
 
-__all__ = ["TOKEN_KEY", "VISER_STORAGE_PREFIX", "patched_index", "make_viser_server"]
+__all__ = [
+    "SOFTWARE_DPR",
+    "TOKEN_KEY",
+    "VISER_STORAGE_PREFIX",
+    "patched_index",
+    "make_viser_server",
+]
 
 #: The localStorage key (as ``client.local_storage`` names it) holding the rater's token.
 TOKEN_KEY = "fapl-token"
 #: viser's client stores ``local_storage`` keys under this prefix (its MessageHandler.tsx).
 VISER_STORAGE_PREFIX = "viser-user:"
+#: Device pixels per CSS pixel of the scene where WebGL runs in software (no GPU): half
+#: the resolution in each direction, a quarter of the pixels to draw.
+SOFTWARE_DPR = 0.75
 
 _SCRIPT = """<script>
 (function () {
@@ -94,9 +117,43 @@ _SCRIPT = """<script>
     }
     return getContext.call(this, type, attrs);
   };
+  // viser's socket worker paces the messages it hands the page to the rate the server sent
+  // them (smoothing animation): a message that follows close on others waits up to ~100
+  // ms. Here the next pair must show the moment it comes: the worker's short timers (< 1
+  // s, the pacing) run at once; its long ones (connection timeouts) are kept.
+  var NativeWorker = window.Worker;
+  var PRELUDE = "(function () { var st = self.setTimeout; self.setTimeout = function (f, ms) {" +
+    " var rest = Array.prototype.slice.call(arguments, 2);" +
+    " return st.apply(self, [f, ms < 1000 ? 0 : ms].concat(rest)); }; })();\\n";
+  if (NativeWorker) {
+    window.Worker = function (url, options) {
+      try {
+        var u = String(url);
+        if (u.indexOf("blob:") === 0) {
+          var x = new XMLHttpRequest();
+          x.open("GET", u, false);
+          x.send();
+          if (x.responseText.indexOf("message_batch") >= 0) {
+            var code = new Blob([PRELUDE + x.responseText], {type: "text/javascript"});
+            url = URL.createObjectURL(code);
+          }
+        }
+      } catch (e) {}
+      return new NativeWorker(url, options);
+    };
+    window.Worker.prototype = NativeWorker.prototype;
+  }
+  // ... and at a lower resolution: viser's client reads fixedDpr from the address.
+  var params = new URLSearchParams(window.location.search);
+  if (!params.has("fixedDpr") && isSoftware()) {
+    params.set("fixedDpr", __SOFTWARE_DPR__);
+    history.replaceState(null, "", window.location.pathname + "?" + params + window.location.hash);
+  }
 })();
 </script>"""
-SCRIPT = _SCRIPT.replace("__TOKEN_KEY__", json.dumps(VISER_STORAGE_PREFIX + TOKEN_KEY))
+SCRIPT = _SCRIPT.replace("__TOKEN_KEY__", json.dumps(VISER_STORAGE_PREFIX + TOKEN_KEY)).replace(
+    "__SOFTWARE_DPR__", json.dumps(str(SOFTWARE_DPR))
+)
 
 _lock = threading.Lock()
 
