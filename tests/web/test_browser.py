@@ -149,6 +149,33 @@ def test_two_raters_at_once_never_exceed_k_nor_see_a_pair_twice(
         assert len({j["rater_id"] for j in js}) == len(js)
 
 
+def test_the_next_pair_shows_at_once_and_is_replaced_if_another_rater_took_it(
+    service, ui, pages, seed_pairs, add_rater
+):
+    ids = seed_pairs(3, k=1)
+    token = add_rater("lou")
+    rater = service.client(token)
+    page = pages.open(token)
+    first = wait_pair(page)
+    assert first == ids[0]
+    time.sleep(1.0)  # the page has fetched the likeliest next pair (ids[1]) by now
+    # Another rater takes that pair (K = 1) before lou answers.
+    other = service.client(add_rater("max"))
+    assert other.next_pair().query_id == ids[1]
+    answer(page, "left")
+    # The page showed ids[1] at once, then the lease named ids[2], which replaced it.
+    wait_text(page, f"Pair {ids[1]} went to other raters meanwhile; here is pair {ids[2]}")
+    assert wait_pair(page, not_id=first) == ids[2]
+    lease = lease_of(rater, ids[2])
+    assert lease is not None and lease.query_id == ids[2]
+    assert f"Stored ✓ pair {first}" in body(page)
+    got = stored(service)
+    assert list(got) == [first] and got[first][0]["rater_id"] == rater.me().id
+    answer(page, "right")
+    assert wait_pair_or_none(page, not_id=ids[2]) is None  # ids[1] went to max
+    assert sorted(stored(service)) == [first, ids[2]]
+
+
 def test_a_reload_resumes_the_session(service, ui, pages, seed_pairs, add_rater):
     seed_pairs(4)
     token = add_rater("carol")
