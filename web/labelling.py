@@ -62,6 +62,8 @@ PREFETCH_PAIRS = 2  # ordinary pairs whose replay is fetched ahead (plus the nex
 MIN_WATCH_SECONDS = 0.3
 #: How long a new tab waits for the answer a closed tab of the same rater still stores.
 SETTLE_SECONDS = 10.0
+#: While a replay plays, its time slider moves at most this often, s.
+SLIDER_SECONDS = 0.25
 
 
 class LabelSession:
@@ -104,6 +106,7 @@ class LabelSession:
         self._then: Callable[[], None] | None = None  # run once settled after closing
         self.idle = threading.Event()  # set while no answer is on its way
         self.idle.set()
+        self._slider_synced = 0.0  # when the playing replay last moved the slider
         self.scene = PairScene(client.scene)
         self._build_gui()
 
@@ -490,7 +493,14 @@ class LabelSession:
             if self.state not in ("watching", "pending") or p is None:
                 return
             if p.advance(wall_seconds):
-                self._draw_locked(sync_slider=True)
+                # The slider follows the replay a few times a second (and where it stops):
+                # each move redraws the page's panel, which the browser pays for in every
+                # frame it changes (without a GPU, on the same core as the scene).
+                now = self._clock()
+                sync = not p.playing or now - self._slider_synced >= SLIDER_SECONDS
+                if sync:
+                    self._slider_synced = now
+                self._draw_locked(sync_slider=sync)
 
     def _draw_locked(self, *, sync_slider: bool) -> None:
         p = self.playback
