@@ -331,14 +331,17 @@ class LabelSession:
             self.state, self.sending, self.pair = "submitting", pair.query_id, None
             self.idle.clear()
             with self.client.atomic():
-                self._set_answers_enabled(False)
                 nxt, self._next = self._next, None
                 if nxt is not None and nxt[0].query_id != pair.query_id and not self.closed:
-                    # The likeliest next pair, at once: its answers wait for the lease.
+                    # The likeliest next pair, at once: its answers wait for the lease
+                    # (refused with a word until then; the buttons stay as they are, so
+                    # the browser redraws no more than the new pair).
                     self._present(nxt[0].query_id, (nxt[1], nxt[2]))
                     self._next = nxt
                     self.state = "pending"
                     self.status.content = self._status_text()
+                else:
+                    self._set_answers_enabled(False)
                 self._say(f"Storing your answer to pair {pair.query_id} ...")
         self._store(pair, choice, ms)
 
