@@ -172,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from server.client import ApiClient
     from web.browser import launch
+    from web.page import SOFTWARE_DPR
 
     tmp = Path(tempfile.mkdtemp(prefix="fapl-bench-web-"))
     store = tmp / "store"
@@ -248,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         **cpu_info(),
         "python": platform.python_version(),
         "browser": "Debian chromium, headless, software WebGL",
+        # device px per CSS px the page draws the scene at without a GPU (web/page.py)
+        "software_dpr": SOFTWARE_DPR,
         "pairs": args.pairs,
         "stored": len(rows),
         "next_pair_median_ms": round(median, 1),
