@@ -35,7 +35,6 @@ import argparse
 import itertools
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -442,24 +441,20 @@ def _rater_token(db_url: str, token_file: Path) -> str:
     return token
 
 
-class LocalWorker:
-    """The embedded default's trainer worker: a ``fapl worker`` child process that runs the
-    jobs operators launch (in ``ROOT/jobs``), started again if it dies, stopped with us.
-    Its log is ``ROOT/worker.log``."""
+class Supervised:
+    """A child process ``fapl run`` keeps running for as long as it runs: started again if
+    it exits (after 1 s, doubling up to 60 s while it keeps exiting within a minute), stopped
+    with us (SIGTERM, then SIGKILL after ``stop_timeout`` s). Output goes to ``log_path``."""
 
-    def __init__(self, api_url: str, token_file: Path, root: Path) -> None:
-        self.command = [
-            sys.executable, "-m", "fapl", "worker", "--url", api_url,
-            "--token-file", str(token_file), "--store", str(root / "store"),
-            "--exit-with-parent", "--runs-dir", str(root / "jobs"),
-        ]  # fmt: skip
-        self.log_path = root / "worker.log"
+    def __init__(self, what: str, command: list[str], log_path: Path, stop_timeout: float):
+        self.what, self.command, self.log_path = what, command, log_path
+        self.stop_timeout = stop_timeout
+        self.starts = 0
         self._stop = threading.Event()
         self._proc: subprocess.Popen | None = None
-        self._thread = threading.Thread(target=self._supervise, name="worker", daemon=True)
+        self._thread = threading.Thread(target=self._supervise, name=what, daemon=True)
 
     def start(self) -> None:
-        _say(f"trainer worker started (jobs in {self.command[-1]}, log {self.log_path})")
         self._thread.start()
 
     def _supervise(self) -> None:
@@ -468,7 +463,7 @@ class LocalWorker:
             while not self._stop.is_set():
                 started = time.monotonic()
                 # Its own session: a Ctrl-C in the terminal reaches fapl run, which stops
-                # the worker with one SIGTERM, not the worker and its training child at once.
+                # the child with one SIGTERM (the worker: not it and its training child at once).
                 self._proc = subprocess.Popen(
                     self.command,
                     stdin=subprocess.DEVNULL,
@@ -476,23 +471,57 @@ class LocalWorker:
                     stderr=subprocess.STDOUT,
                     start_new_session=True,
                 )
+                self.starts += 1
                 code = self._proc.wait()
                 if self._stop.is_set():
                     return
                 backoff = 1.0 if time.monotonic() - started > 60 else min(backoff * 2, 60.0)
-                _say(f"the trainer worker exited ({code}); starting it again in {backoff:g} s")
+                _say(f"{self.what} exited ({code}); starting again in {backoff:g} s")
                 self._stop.wait(backoff)
 
     def stop(self) -> None:
         self._stop.set()
         proc = self._proc
         if proc is not None and proc.poll() is None:
-            proc.terminate()  # the worker SIGTERMs its training child, which checkpoints
+            proc.terminate()
             try:
-                proc.wait(timeout=60)
+                proc.wait(timeout=self.stop_timeout)
             except subprocess.TimeoutExpired:
                 proc.kill()
+                proc.wait()
         self._thread.join(timeout=5)
+
+
+class LocalWorker(Supervised):
+    """The embedded default's trainer worker: a ``fapl worker`` child process that runs the
+    jobs operators launch (in ``ROOT/jobs``), started again if it dies, stopped with us
+    (it SIGTERMs its training child, which checkpoints). Its log is ``ROOT/worker.log``."""
+
+    def __init__(self, api_url: str, token_file: Path, root: Path) -> None:
+        super().__init__(
+            "the trainer worker",
+            [
+                sys.executable,
+                "-m",
+                "fapl",
+                "worker",
+                "--url",
+                api_url,
+                "--token-file",
+                str(token_file),
+                "--store",
+                str(root / "store"),
+                "--exit-with-parent",
+                "--runs-dir",
+                str(root / "jobs"),
+            ],  # fmt: skip
+            root / "worker.log",
+            stop_timeout=60,
+        )
+
+    def start(self) -> None:
+        _say(f"trainer worker started (jobs in {self.command[-1]}, log {self.log_path})")
+        super().start()
 
 
 def _serve_with_ui(
@@ -531,29 +560,28 @@ def _worker_and_raters(args: argparse.Namespace, api_url: str, admin_file: Path)
     as long as the service runs, with or without the web UI; stopped on the way out."""
     worker = None if args.no_worker else LocalWorker(api_url, admin_file, args.dir)
     raters = None
+    if args.synthetic > 0:
+        # Started again if they exit (a service that did not answer within --wait; a crash):
+        # each start makes its raters' accounts anew (synthetic-<seed>-<i>-2, ...). Stopped
+        # with SIGTERM, which fapl rate takes as Ctrl-C (each rater ends its current pair;
+        # unlike SIGINT it is never inherited ignored).
+        raters = Supervised(
+            "the synthetic raters",
+            [sys.executable, "-m", "fapl", "rate", "--synthetic", str(args.synthetic),
+             "--url", api_url, "--token-file", str(admin_file),
+             "--seed", str(args.seed), "--exit-with-parent"],
+            args.dir / "raters.log",
+            stop_timeout=20,
+        )  # fmt: skip
     try:
         if worker is not None:
             worker.start()
-        if args.synthetic > 0:
-            log_path = args.dir / "raters.log"
-            with open(log_path, "a") as log:
-                raters = subprocess.Popen(
-                    [sys.executable, "-m", "fapl", "rate", "--synthetic", str(args.synthetic),
-                     "--url", api_url, "--token-file", str(admin_file),
-                     "--seed", str(args.seed), "--exit-with-parent"],
-                    stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                )  # fmt: skip
-            _say(f"{args.synthetic} synthetic raters labelling (log {log_path})")
+        if raters is not None:
+            raters.start()
+            _say(f"{args.synthetic} synthetic raters labelling (log {raters.log_path})")
         yield
     finally:
-        if raters is not None and raters.poll() is None:
-            # each rater stops after its current pair (SIGTERM: fapl rate takes it as
-            # Ctrl-C, and unlike SIGINT it is never inherited ignored)
-            raters.send_signal(signal.SIGTERM)
-            try:
-                raters.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                raters.kill()
+        if raters is not None:
+            raters.stop()
         if worker is not None:
             worker.stop()

@@ -82,3 +82,43 @@ def test_it_names_the_fapl_on_path_or_its_path(monkeypatch):
     assert fapl_command() == str((bin_dir / "fapl").relative_to(bin_dir.parent.parent))
     monkeypatch.setenv("PATH", f"{bin_dir}:/usr/bin:/bin")
     assert fapl_command() == "fapl"
+
+
+def test_fapl_run_starts_its_children_again_when_they_exit_and_stops_them(tmp_path, capsys):
+    """fapl run's worker and synthetic raters are Supervised: a child that exits is started
+    again (1 s, then 2 s: the backoff doubles while it keeps exiting at once), and stop()
+    ends the one running, SIGKILLing it if SIGTERM does not."""
+    import time
+
+    from fapl.run import Supervised
+
+    exits = Supervised(
+        "the quitter", [sys.executable, "-c", "print('up', flush=True)"], tmp_path / "q.log", 5
+    )
+    exits.start()
+    deadline = time.monotonic() + 20
+    while exits.starts < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    exits.stop()
+    assert exits.starts >= 3
+    assert (tmp_path / "q.log").read_text().count("up") >= 2  # the last may be stopped early
+    said = capsys.readouterr().out
+    assert "the quitter exited (0); starting again in 2 s" in said, said
+
+    stubborn = Supervised(
+        "the stubborn one",
+        [sys.executable, "-c",
+         "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN);"
+         " print('ready', flush=True); time.sleep(60)"],
+        tmp_path / "s.log",
+        0.5,
+    )  # fmt: skip
+    stubborn.start()
+    deadline = time.monotonic() + 20
+    log = tmp_path / "s.log"
+    while not (log.exists() and "ready" in log.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    started = time.monotonic()
+    stubborn.stop()
+    assert time.monotonic() - started < 10 and stubborn.starts == 1
+    assert stubborn._proc is not None and stubborn._proc.poll() is not None  # killed
