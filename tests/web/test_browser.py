@@ -441,3 +441,55 @@ def test_an_answer_the_service_never_acknowledged_is_sent_again_and_stored_once(
         assert "1 labelled this session" in body(page)
     finally:
         app.stop()
+
+
+def test_a_database_outage_is_said_in_the_page_and_the_answer_kept_until_stored(
+    service, browser, pages_in, seed_pairs, add_rater
+):
+    """While the service answers 503 ``database_unavailable`` (its database is down: the
+    answer the service itself gives, tests/server/test_database_outage.py), the page says
+    so and keeps the rater's answer; it is stored once when the database is back."""
+    import httpx
+
+    from web.app import WebApp
+
+    class DatabaseDown(httpx.BaseTransport):
+        """POST /judgements answers 503 as the service does while its database is down,
+        ``n`` times, without reaching it."""
+
+        def __init__(self, n: int) -> None:
+            self.inner, self.n, self.refused = httpx.HTTPTransport(), n, 0
+
+        def handle_request(self, request):
+            if request.method == "POST" and request.url.path.endswith("/judgements") and self.n:
+                self.n -= 1
+                self.refused += 1
+                return httpx.Response(
+                    503,
+                    json={
+                        "detail": "the database is unavailable; retry",
+                        "code": "database_unavailable",
+                    },
+                    headers={"Retry-After": "1"},
+                    request=request,
+                )
+            return self.inner.handle_request(request)
+
+    seed_pairs(2)
+    transport = DatabaseDown(4)  # more than the UI's immediate retries: it waits and retries
+    app = WebApp(service.url, port=0, transport=transport)
+    try:
+        page = pages_in(app.url).open(add_rater("lee"))
+        first = wait_pair(page)
+        answer(page, "left")
+        wait_text(page, "The service cannot store it right now")
+        assert "the database is unavailable" in body(page)
+        assert "is kept and sent again" in body(page)
+        assert stored(service) == {}  # nothing reached the database yet
+        wait_text(page, f"Stored ✓ pair {first}", timeout=30)
+        wait_pair(page, not_id=first)
+        got = stored(service)
+        assert [len(got[q]) for q in got] == [1] and first in got
+        assert transport.refused == 4
+    finally:
+        app.stop()
