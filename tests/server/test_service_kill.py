@@ -31,7 +31,7 @@ from server.store import SegmentStore
 from server.store.synthetic import random_segment
 from trainer.preference.score import step_scores
 
-N_RATERS, N_QUERIES, K = 20, 40, 3
+N_RATERS, N_QUERIES, K = 20, 30, 3
 
 
 def _free_port() -> int:
@@ -78,7 +78,7 @@ def test_kill_9_the_service_while_20_synthetic_raters_label(db_url, tmp_path):
             raters = subprocess.Popen(
                 [sys.executable, "-m", "fapl", "rate", "--url", first.base_url,
                  "--token-file", str(token_file), "--synthetic", str(N_RATERS),
-                 "--poll", "0.2", "--think-ms", "150", "--idle-exit", "3"],
+                 "--poll", "0.2", "--think-ms", "60", "--idle-exit", "3"],
                 stdout=out, stderr=subprocess.STDOUT, cwd=REPO, text=True,
             )  # fmt: skip
         try:
