@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from trainer.expert import ExpertConfig
-from trainer.flags import HYBRID, OUTPUT, PREFERENCE, REPLAY, RUN, flag
+from trainer.flags import HYBRID, OUTPUT, PREFERENCE, REPLAY, RUN, flag, sizes
 from trainer.sac_config import SACConfig
 
 __all__ = ["REWARDS", "ALGOS", "SELECTIONS", "RATERS", "RESUMABLE_FIELDS", "TrainConfig"]
@@ -309,6 +309,19 @@ class TrainConfig:
     )
     """Held-out segments per scripted behaviour (8 behaviours) the per-round Spearman and
     collision AUC are measured on (0: not measured)."""
+    snapshot_labels: tuple[int, ...] | None = field(
+        default=None,
+        metadata=flag(
+            "label counts M whose policy is saved to DIR/snapshots/labels-M.pt, e.g. 250,500",
+            PREFERENCE,
+            parse=sizes,
+            metavar="M,M,...",
+        ),
+    )
+    """Label milestones (increasing, each in 1 .. ``labels``): for each M, the policy at the
+    last step the run had used at most M labels -- just before the round that asks past M,
+    or the end of the run for M = ``labels`` -- is saved to ``out/snapshots/labels-M.pt``
+    (loadable like ``best_agent.pt``; summary.json lists them). None: no snapshots."""
 
     # --- evaluation ------------------------------------------------------------------------
     eval_every: int = field(default=500, metadata=flag("episodes between evaluations", OUTPUT))
@@ -445,6 +458,24 @@ class TrainConfig:
             ("round_min_labels", 1),
         ):
             integer(name, minimum)
+        if self.snapshot_labels is not None:
+            m = self.snapshot_labels
+            if isinstance(m, list):  # from JSON
+                m = tuple(m)
+                object.__setattr__(self, "snapshot_labels", m)
+            if (
+                not preference
+                or not isinstance(m, tuple)
+                or not m
+                or any(isinstance(v, bool) or not isinstance(v, int) for v in m)
+                or any(not 1 <= v <= self.labels for v in m)
+                or any(a >= b for a, b in zip(m, m[1:], strict=False))
+            ):
+                raise fail(
+                    "snapshot_labels",
+                    f"None or increasing label counts in 1 .. labels ({self.labels}), with "
+                    f"algo 'fapl' or 'apl'",
+                )
         for name in ("round_timeout", "poll_every"):
             v = getattr(self, name)
             if (
@@ -575,6 +606,8 @@ class TrainConfig:
         """JSON-ready dict (nested configs as dicts, tuples as lists)."""
         d = asdict(self)
         d["sac"]["hidden_sizes"] = list(self.sac.hidden_sizes)
+        if self.snapshot_labels is not None:
+            d["snapshot_labels"] = list(self.snapshot_labels)
         return d
 
     @classmethod

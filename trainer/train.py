@@ -17,6 +17,13 @@
    episodes and every ``checkpoint_minutes`` minutes;
 5. write the final checkpoint, then the final evaluation and ``summary.json``.
 
+Label milestones (FAPL / APL, ``cfg.snapshot_labels``): the policy of milestone M is the
+agent at the last step the run had used at most M labels -- copied before the round that
+asks past M and saved once that round has asked (``out/snapshots/labels-M.pt``,
+:func:`snapshot_path`), or, for M = ``labels``, the agent at the end of the run (rewritten
+when a resumed run extends it). The checkpoint lists the snapshots taken, so a resumed run
+neither takes one again nor misses one.
+
 Vector-env bookkeeping: the env autoresets in gymnasium's NEXT_STEP mode, so the step
 after an episode ends only resets that world; its action is ignored and nothing is stored
 for it (``live = ~autoreset_pending``). The loop stops after the vector step in which the
@@ -91,6 +98,7 @@ __all__ = [
     "RESUMABLE_FIELDS",
     "BEST_AGENT",
     "TrainingInterrupted",
+    "snapshot_path",
 ]
 
 log = logging.getLogger(__name__)
@@ -264,6 +272,12 @@ def load_agent(path: str | Path) -> SAC:
     return agent
 
 
+def snapshot_path(out: str | Path, milestone: int) -> Path:
+    """Where a run in ``out`` saves the policy of label milestone ``milestone``
+    (:attr:`TrainConfig.snapshot_labels`; :func:`load_agent` reads it)."""
+    return Path(out) / "snapshots" / f"labels-{milestone}.pt"
+
+
 def _write_best(out: Path, best: dict[str, Any] | None) -> None:
     """Make ``out/best_agent.pt`` hold ``best`` ({"agent", "eval", "episodes"}), or not exist."""
     path = out / BEST_AGENT
@@ -335,6 +349,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         cfg.episodes, enabled=cfg.progress, interval=cfg.progress_every, window=SUCCESS_WINDOW
     )
     last_eval: dict[str, Any] | None = None
+    snapshots: dict[int, dict[str, int]]  # milestone -> labels, episodes, step of its snapshot
 
     if resume:
         if not has_checkpoint(out):
@@ -348,6 +363,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         reward.load_state_dict(ckpt.state["reward"])
         best = ckpt.state["best"]
         last_eval = ckpt.state.get("last_eval")
+        snapshots = dict(ckpt.state.get("snapshots", {}))
         _write_best(out, best)  # drops a best found by the end-of-run report
         eb, b = _make_buffers(cfg, spec, envs.config)
         eb.load_state_dict(ckpt.buffers["EB"])
@@ -395,6 +411,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         loop.ep_discomfort = np.zeros(n, np.int64)
         loop.begin_episodes(np.arange(n))
         best = None
+        snapshots = {}
         logger.log_dict({"charts/buffer_eb": len(eb), "charts/demo_transitions": len(eb)}, 0)
     (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
 
@@ -429,6 +446,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             "reward": reward.state_dict(),
             "best": best,
             "last_eval": last_eval,
+            "snapshots": dict(snapshots),
         }
         path = save_checkpoint(
             out,
@@ -473,6 +491,26 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             f"({time.perf_counter() - t_eval:.1f} s{note})"
         )
 
+    def snapshot(milestone: int, agent_state: dict[str, Any], labels: int) -> None:
+        """Save the policy of ``milestone`` (:attr:`TrainConfig.snapshot_labels`): the agent
+        state ``agent_state`` of a moment the run had used ``labels`` <= milestone labels."""
+        info = {
+            "milestone": milestone,
+            "labels": labels,
+            "episodes": loop.episodes_done,
+            "global_step": loop.global_step,
+        }
+        path = snapshot_path(out, milestone)
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save({"agent": agent_state, **info}, tmp)
+        tmp.replace(path)
+        snapshots[milestone] = info
+        bar.announce(
+            f"snapshot: the policy of {labels} labels (milestone {milestone}, episode "
+            f"{loop.episodes_done}) -> {path}"
+        )
+
     waiting_said = [0.0]  # when the last "waiting for judgements" line was shown
 
     def preference_round() -> None:
@@ -481,7 +519,15 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         if pref.waiting:
             metrics = pref.collect([eb, b], loop.global_step, time.perf_counter() - t0)
         else:
+            # a milestone this round may pass: keep the policy as it is before the round
+            before = pref.labels_used
+            due = [m for m in cfg.snapshot_labels or () if m not in snapshots and m >= before]
+            held = agent.state_dict() if due else None  # copies (SAC.state_dict)
             metrics = pref.run_round([eb, b], loop.global_step, time.perf_counter() - t0)
+            for m in due:
+                if pref.labels_used > m:
+                    assert held is not None
+                    snapshot(m, held, before)
             if metrics is None and pref.waiting:
                 waiting_said[0] = time.monotonic()
                 bar.announce(
@@ -677,6 +723,10 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
 
         if pref is not None:
             pref.finish()  # withdraw a round still waiting: the run will not read it
+            if pref.labels_used >= cfg.labels:  # no round comes any more: the last policy
+                for m in cfg.snapshot_labels or ():
+                    if m >= pref.labels_used:
+                        snapshot(m, agent.state_dict(), pref.labels_used)
         final = checkpoint()
         if stop.signum is not None:  # came during the last step's checkpoint: stop here too
             raise TrainingInterrupted(stop.signum, final)
@@ -698,6 +748,10 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                 "rounds": pref.rounds,
                 "last_round": {k.removeprefix("charts/"): v for k, v in pref.last_metrics.items()},
             }
+            if cfg.snapshot_labels is not None:
+                summary["preference"]["snapshots"] = {
+                    str(m): snapshots[m] for m in sorted(snapshots)
+                }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     finally:
         bar.close()

@@ -16,7 +16,7 @@ from trainer.config import TrainConfig
 from trainer.logging import read_metrics
 from trainer.preference.loop import PreferenceReward
 from trainer.preference.segments import input_rows
-from trainer.train import train
+from trainer.train import load_agent, snapshot_path, train
 
 
 @pytest.fixture(autouse=True)
@@ -131,14 +131,37 @@ def test_a_tiny_apl_run_starts_from_a_random_policy_and_waits_for_the_first_fit(
     assert result.num_updates > 0
 
 
+def _snapshot(run_dir, milestone):
+    return torch.load(snapshot_path(run_dir, milestone), map_location="cpu", weights_only=False)
+
+
+def _same_tensors(a, b) -> bool:
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same_tensors(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(_same_tensors(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+# Rounds ask 10 labels each (10, 20, 30): milestone 5 is the policy just before round 1
+# (FAPL's, pre-trained without labels), 10 the one just before round 2, 25 the one just
+# before round 3 (trained on 20 labels), 30 the one at the end of the run.
+MILESTONES = (5, 10, 25, 30)
+
+
 def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
-    whole = train(tiny(tmp_path, "whole", "fapl"))
-    first = train(tiny(tmp_path, "split", "fapl", episodes=7))
+    whole = train(tiny(tmp_path, "whole", "fapl", snapshot_labels=MILESTONES))
+    first = train(tiny(tmp_path, "split", "fapl", episodes=7, snapshot_labels=MILESTONES))
     assert first.episodes < whole.episodes
     mid = _reward(tmp_path / "split")
     assert mid.phase == "learn" and 0 < mid.labels_used < 30  # stopped between rounds
     assert any(mid.recorder.steps)  # with episodes in progress
-    rest = train(tiny(tmp_path, "split", "fapl"), resume=True)
+    paths = {m: snapshot_path(tmp_path / "split", m) for m in MILESTONES}
+    taken_before = {m: p.stat().st_mtime_ns for m, p in paths.items() if p.exists()}
+    assert 0 < len(taken_before) < len(MILESTONES)  # some taken before the stop, some after
+    rest = train(tiny(tmp_path, "split", "fapl", snapshot_labels=MILESTONES), resume=True)
     assert (rest.episodes, rest.global_step, rest.num_updates) == (
         whole.episodes,
         whole.global_step,
@@ -151,6 +174,39 @@ def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
     for k, v in a.model.state_dict().items():
         assert torch.equal(v, b.model.state_dict()[k]), k
     assert a.judgements == b.judgements and a.pairs == b.pairs
+    # the snapshots: taken once each (not again on resume), the same as the whole run's
+    for m, mtime in taken_before.items():
+        assert paths[m].stat().st_mtime_ns == mtime, m
+    import json
+
+    summaries = [
+        json.loads((tmp_path / d / "summary.json").read_text()) for d in ("whole", "split")
+    ]
+    assert summaries[0]["preference"]["snapshots"] == summaries[1]["preference"]["snapshots"]
+    for m in MILESTONES:
+        assert _same_tensors(_snapshot(tmp_path / "whole", m), _snapshot(tmp_path / "split", m))
+
+
+def test_a_snapshot_is_the_policy_of_the_last_step_within_its_milestone(tmp_path):
+    cfg = tiny(tmp_path, "run", "fapl", snapshot_labels=MILESTONES)
+    result = train(cfg)
+    rounds = [(s, v) for s, k, v in read_metrics(cfg.out) if k == "charts/pref_labels"]
+    assert [v for _, v in rounds] == [10, 20, 30]
+    shots = {m: _snapshot(cfg.out, m) for m in MILESTONES}
+    # taken at the step of the round that asked past the milestone, with the labels before it
+    assert (shots[5]["labels"], shots[5]["global_step"]) == (0, rounds[0][0])
+    assert (shots[10]["labels"], shots[10]["global_step"]) == (10, rounds[1][0])
+    assert (shots[25]["labels"], shots[25]["global_step"]) == (20, rounds[2][0])
+    assert (shots[30]["labels"], shots[30]["global_step"]) == (30, result.global_step)
+    # distinct policies, each loadable like best_agent.pt; the last one is the final agent
+    agents = {m: load_agent(snapshot_path(cfg.out, m)) for m in MILESTONES}
+    assert agents[5].num_updates < agents[10].num_updates < agents[25].num_updates
+    assert agents[25].num_updates < agents[30].num_updates
+    actors = {m: a.state_dict()["actor"] for m, a in agents.items()}
+    assert not _same_tensors(actors[5], actors[10])
+    assert not _same_tensors(actors[10], actors[25])
+    assert not _same_tensors(actors[25], actors[30])
+    assert_same_state(agents[30], result.agent)
 
 
 @pytest.mark.parametrize(
@@ -174,6 +230,11 @@ def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
         ({"algo": "apl", "reward_epochs": 0}, "reward_epochs"),
         ({"algo": "fapl", "reward_inputs": "pixels"}, "reward_inputs"),
         ({"algo": "fapl", "reward_output": "relu"}, "reward_output"),
+        ({"algo": "fapl", "snapshot_labels": (0, 10)}, "snapshot_labels"),
+        ({"algo": "fapl", "snapshot_labels": (500, 250)}, "snapshot_labels"),
+        ({"algo": "fapl", "labels": 100, "snapshot_labels": (50, 150)}, "snapshot_labels"),
+        ({"algo": "fapl", "snapshot_labels": ()}, "snapshot_labels"),
+        ({"snapshot_labels": (10,)}, "snapshot_labels"),
     ],
 )
 def test_preference_config_is_validated(changes, field):
