@@ -24,7 +24,15 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["BUDGETS", "Budget", "baseline_config", "train_config", "shrunk", "TEST_FIRST_CASE"]
+__all__ = [
+    "BUDGETS",
+    "Budget",
+    "baseline_config",
+    "train_config",
+    "shrunk",
+    "config_changes",
+    "TEST_FIRST_CASE",
+]
 
 #: First test case of the protocol (``fapl`` case k = ``default_rng([2022, k])``): far from
 #: the training runs' validation cases 0 .. eval_episodes - 1, never a training reset.
@@ -238,6 +246,20 @@ def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 _NOT_COUNTS = {"out", "progress", "progress_every", "tensorboard", "checkpoint_minutes"}
 
 
+def config_changes(
+    what: str, full: Mapping[str, Any], budget: Mapping[str, Any]
+) -> list[dict[str, Any]]:
+    """``[{"what": "<what> <field>", "full", "budget"}]`` for every field whose value differs
+    between two configs' ``to_dict()`` (nested fields as ``sac.tau``), display and
+    bookkeeping fields left out."""
+    a, b = _flat(full), _flat(budget)
+    return [
+        {"what": f"{what} {k}", "full": a[k], "budget": b[k]}
+        for k in a
+        if a[k] != b[k] and k not in _NOT_COUNTS
+    ]
+
+
 def shrunk(budget: Budget, humans: int = 5, seed: int = 0) -> list[dict[str, Any]]:
     """What ``budget`` changes from ``full``: ``[{"what", "full", "budget"}]``, one row per
     protocol count and per method config field that differs (resolved configs compared)."""
@@ -250,19 +272,15 @@ def shrunk(budget: Budget, humans: int = 5, seed: int = 0) -> list[dict[str, Any
         rows.append(
             {"what": "humans (default)", "full": list(FULL.humans), "budget": list(budget.humans)}
         )
-    a = _flat(baseline_config(FULL, "sarl", humans, seed).to_dict())
-    b = _flat(baseline_config(budget, "sarl", humans, seed).to_dict())
-    rows += [
-        {"what": f"CADRL/SARL/RGL {k}", "full": a[k], "budget": b[k]}
-        for k in a
-        if a[k] != b[k] and k not in _NOT_COUNTS
-    ]
+    rows += config_changes(
+        "CADRL/SARL/RGL",
+        baseline_config(FULL, "sarl", humans, seed).to_dict(),
+        baseline_config(budget, "sarl", humans, seed).to_dict(),
+    )
     for algo in ("apl", "fapl"):
-        a = _flat(train_config(FULL, algo, humans, seed, "x").to_dict())
-        b = _flat(train_config(budget, algo, humans, seed, "x").to_dict())
-        rows += [
-            {"what": f"{algo.upper()} {k}", "full": a[k], "budget": b[k]}
-            for k in a
-            if a[k] != b[k] and k not in _NOT_COUNTS
-        ]
+        rows += config_changes(
+            algo.upper(),
+            train_config(FULL, algo, humans, seed, "x").to_dict(),
+            train_config(budget, algo, humans, seed, "x").to_dict(),
+        )
     return rows
