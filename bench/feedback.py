@@ -27,7 +27,9 @@ share the pool, the test set, the model's initial weights and the generator seed
 ONE APL run (``fapl train --algo fapl|apl --rater synthetic``, in-process) with
 ``TrainConfig.snapshot_labels`` at the milestones: the policy of milestone M is the agent
 at the last step its run had used at most M labels (just before the round that asks past
-M; for the last milestone, the total label budget, the agent at the end of the run). Every
+M; for the last milestone, the total label budget, the agent at the end of the run; a run
+whose episodes end before its rounds have asked every label is resumed, bit for bit, with
+more episodes: ``episodes_added`` in the JSON, :mod:`trainer.preference.milestones`). Every
 snapshot is evaluated (deterministic actions) on the same unseen test cases, ``fapl``
 preset, cases ``TEST_FIRST_CASE`` (1000) .. + ``--test-cases`` (never a training reset, apart
 from the runs' validation cases; :mod:`trainer.preference.milestones`). Reported per method
@@ -51,8 +53,8 @@ every count ``small`` changes from ``full``):
 - ``small`` (the default, ``make bench``): part 1 with 3 x 64 hidden units, a pool of
   8 x 120 and milestones 100/200/300/500, 3 seeds (about 4 minutes); part 2 with 5 humans,
   the same milestones 250/500/1,000/1,500 and all 1,500 labels, but in rounds of 250 labels
-  every 1,600 transitions (the first at about 2,000 transitions for both methods, the last
-  at about 10,000), a 3 x 64 reward ensemble (at most 20 epochs per refit), SAC with
+  every 1,200 transitions (the first at about 2,000 transitions for both methods, the last
+  at about 8,000), a 3 x 64 reward ensemble (at most 20 epochs per refit), SAC with
   (64, 64) hidden layers and a 32-wide encoder, one update per 4 transitions, 110 APL
   episodes (random actions for the first 2,000 transitions) / 50 demonstrations + 16
   curious-exploration + 110 FAPL episodes, no validation during training, no held-out
@@ -152,7 +154,7 @@ POLICY_BUDGETS: dict[str, dict[str, Any]] = {
         test_cases=100,
         train=dict(
             labels_per_round=250,
-            round_every=1600,
+            round_every=1200,
             reward_hidden=64,
             reward_epochs=20,
             heldout_segments=0,
@@ -164,7 +166,8 @@ POLICY_BUDGETS: dict[str, dict[str, Any]] = {
         ),
         # the first round at about 2,000 transitions for both (APL: learning_starts; FAPL:
         # the end of its exploration), then one every round_every: the sixth and last at
-        # about 10,000 of the ~12,000 (APL) / ~14,000 (FAPL) transitions
+        # about 8,000 of the up to ~13,000 (APL) / ~15,000 (FAPL) transitions (episodes
+        # time out after 120 steps; shorter ones extend the run: policy_at_milestones)
         apl=dict(episodes=110, learning_starts=2000),
         fapl=dict(
             demos=50,
@@ -392,6 +395,7 @@ def part2(budget: str, pcfg: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
                     "method": algo,
                     "seconds": round(time.perf_counter() - t0, 1),
                     "episodes": result["summary"]["episodes"],
+                    "episodes_added": result["episodes_added"],
                     "global_step": result["summary"]["global_step"],
                     "updates": result["summary"]["updates"],
                     "labels_used": pref["labels_used"],

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from trainer.preference.milestones import labels_ratio
+from trainer.preference.milestones import labels_ratio, policy_at_milestones
 from trainer.train import load_agent, snapshot_path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -86,3 +86,15 @@ def test_the_feedback_benchmark_runs_both_parts_on_a_tiny_budget(tmp_path, capsy
         actors = [load_agent(snapshot_path(d, m)).state_dict()["actor"] for m in milestones]
         for a, b in zip(actors, actors[1:], strict=False):  # distinct policies
             assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_run_whose_episodes_end_before_its_labels_is_extended_until_they_are_used(tmp_path):
+    # rounds every 200 transitions: 3 episodes (2 worlds, ~110 steps each) ask only 20 of 30
+    cfg = _bench().policy_config("tiny", "apl", 2, 0, str(tmp_path / "apl"))
+    cfg = cfg.replace(episodes=3, round_every=200)
+    result = policy_at_milestones(cfg, [10, 20, 30], 2, 1000)
+    assert result["episodes_added"] >= 1
+    assert result["summary"]["preference"]["labels_used"] == 30
+    assert result["summary"]["episodes"] >= 3 + result["episodes_added"]
+    assert [p["labels"] for p in result["points"]] == [10, 20, 30]
+    assert result["points"][-1]["global_step"] == result["summary"]["global_step"]

@@ -108,15 +108,33 @@ def evaluate_snapshots(
 
 
 def policy_at_milestones(
-    cfg: TrainConfig, milestones: Sequence[int], test_cases: int, first_case: int
+    cfg: TrainConfig,
+    milestones: Sequence[int],
+    test_cases: int,
+    first_case: int,
+    *,
+    max_extensions: int = 4,
 ) -> dict[str, Any]:
     """Train ``cfg`` (FAPL or APL) saving the policy at each of ``milestones`` and evaluate
     the snapshots (module docstring): ``{"points": evaluate_snapshots(...), "summary":
-    the run's summary.json}``."""
+    the run's summary.json, "episodes_added": ...}``.
+
+    The rounds are spaced in transitions, the run's length in episodes: when the episodes
+    end before the rounds have asked every label (short episodes), the run is resumed --
+    the same run, bit for bit, only longer -- with a quarter more of ``cfg.episodes`` at a
+    time, at most ``max_extensions`` times; ``episodes_added`` says how many it took."""
     from trainer.train import train
 
     cfg = cfg.replace(snapshot_labels=tuple(milestones))
     train(cfg)
     summary = json.loads((Path(cfg.out) / "summary.json").read_text())
+    added = 0
+    step = max(1, cfg.episodes // 4)
+    for _ in range(max_extensions):
+        if summary["preference"]["labels_used"] >= cfg.labels:
+            break
+        added += step
+        train(cfg.replace(episodes=cfg.episodes + added), resume=True)
+        summary = json.loads((Path(cfg.out) / "summary.json").read_text())
     points = evaluate_snapshots(cfg.out, milestones, cfg.humans, test_cases, first_case, cfg.preset)
-    return {"points": points, "summary": summary}
+    return {"points": points, "summary": summary, "episodes_added": added}
