@@ -83,7 +83,7 @@ def evaluate_snapshots(
             humans,
             test_cases,
             first_case=first_case,
-            num_envs=min(64, test_cases),
+            num_envs=min(128, test_cases),  # one pass (the results do not depend on it)
         )
         metrics = report.metrics
         rows.append(
