@@ -58,11 +58,11 @@ every count ``small`` changes from ``full``):
   per refit), SAC with (64, 64) hidden layers and a 32-wide encoder, one update per 4
   transitions, 110 APL episodes (random actions for the first 2,000 transitions) / 50
   demonstrations + 16 curious-exploration + 110 FAPL episodes, no validation during
-  training, no held-out reward diagnostics, and 2 seeds: a seed costs about 5 1/2 minutes
-  of one core (two runs of ~2 minutes, eight evaluations of ~13 s), so 3 seeds do not fit
-  in 30 minutes with part 1 on the shared machine. Nothing learns to navigate at this
-  size: the numbers show the pipeline and the shape of the curves, not the paper's result.
-  The JSON's ``wall_s`` is the measured time (docs/preference.md).
+  training, no held-out reward diagnostics; 3 seeds (a seed costs about 3 1/2 minutes of
+  one core: two runs of 1 1/2 to 2 minutes, most of it SAC updates and reward refits,
+  and eight evaluations of a few seconds). Nothing learns to navigate at this size: the
+  numbers show the pipeline and the shape of the curves, not the paper's result. The
+  JSON's ``wall_s`` is the measured time (docs/preference.md).
 - ``tiny``: seconds, for the end-to-end test only (tests/trainer/test_feedback_bench.py).
 """
 
@@ -148,7 +148,7 @@ POLICY_BUDGETS: dict[str, dict[str, Any]] = {
         sac={},
     ),
     "small": dict(
-        policy_seeds=2,
+        policy_seeds=3,
         policy_humans=5,
         policy_milestones="250,500,1000,1500",
         test_cases=100,
