@@ -85,6 +85,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from trainer.config import REWARD_INPUTS, TrainConfig  # noqa: E402
 
+BENCH_START = time.perf_counter()
+
 #: Part 1's settings per budget (each one a flag).
 BUDGETS = {
     "small": dict(
@@ -271,7 +273,7 @@ def part1(cfg: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
         patience=10,
         normalise=not args.no_normalise,
     )
-    started = time.perf_counter()
+    started, cpu0 = time.perf_counter(), time.process_time()
     runs = []
     baselines = []
     for seed in range(cfg["seeds"]):
@@ -362,6 +364,7 @@ def part1(cfg: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
         "env_reward": baselines,
         "runs": runs,
         "part1_wall_s": round(time.perf_counter() - started, 1),
+        "part1_cpu_s": round(time.process_time() - cpu0, 1),
     }
 
 
@@ -373,11 +376,11 @@ def part2(budget: str, pcfg: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
 
     milestones = [int(m) for m in str(pcfg["policy_milestones"]).split(",")]
     humans = pcfg["policy_humans"]
-    started = time.perf_counter()
+    started, cpu0 = time.perf_counter(), time.process_time()
     runs = []
     for seed in range(pcfg["policy_seeds"]):
         for algo in ("fapl", "apl"):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = runs_dir / f"{algo}-seed{seed}"
             cfg = policy_config(budget, algo, humans, seed, str(out))
             result = policy_at_milestones(cfg, milestones, pcfg["test_cases"], TEST_FIRST_CASE)
@@ -394,6 +397,7 @@ def part2(budget: str, pcfg: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
                     "seed": seed,
                     "method": algo,
                     "seconds": round(time.perf_counter() - t0, 1),
+                    "cpu_s": round(time.process_time() - c0, 1),
                     "episodes": result["summary"]["episodes"],
                     "episodes_added": result["episodes_added"],
                     "global_step": result["summary"]["global_step"],
@@ -408,7 +412,8 @@ def part2(budget: str, pcfg: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
                 f"{[round(p['success_rate'], 2) for p in points]}, discomfort "
                 f"{[round(p['discomfort_frequency'], 3) for p in points]} at labels "
                 f"{[p['labels'] for p in points]} ({time.perf_counter() - t0:.0f} s, "
-                f"{result['summary']['episodes']} episodes)"
+                f"{time.process_time() - c0:.0f} s CPU, {result['summary']['episodes']} "
+                f"episodes; {time.perf_counter() - BENCH_START:.0f} s since the start)"
             )
 
     def stat(method: str, key: str) -> dict[str, list[float]]:
@@ -446,6 +451,7 @@ def part2(budget: str, pcfg: dict[str, Any], runs_dir: Path) -> dict[str, Any]:
         },
         "policy_runs": runs,
         "part2_wall_s": round(time.perf_counter() - started, 1),
+        "part2_cpu_s": round(time.process_time() - cpu0, 1),
     }
 
 
@@ -563,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
     from fapl.machine import cpu_info
 
     torch.set_num_threads(args.threads)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     load_start = os.getloadavg()[0]
     out: dict[str, Any] = {
         "benchmark": "feedback (part 1: reward-model quality; part 2: policy at label milestones)",
@@ -598,6 +604,8 @@ def main(argv: list[str] | None = None) -> int:
     out.update(
         {
             "wall_s": round(time.perf_counter() - started, 1),
+            # this process's CPU time: about the wall time on an idle machine (one thread)
+            "cpu_s": round(time.process_time() - cpu_started, 1),
             "load_average_at_start": load_start,
             "load_average_at_end": os.getloadavg()[0],
             "date": datetime.now(UTC).isoformat(timespec="seconds"),
