@@ -51,18 +51,19 @@ every count ``small`` changes from ``full``):
   transitions, 3 x 256 reward ensemble), milestones 250/500/1,000/1,500, 3 seeds, 100 test
   cases. Days on the 2-core machine.
 - ``small`` (the default, ``make bench``): part 1 with 3 x 64 hidden units, a pool of
-  8 x 120 and milestones 100/200/300/500, 3 seeds (4 to 8 minutes on the shared machine);
+  8 x 120 and milestones 100/200/300/500, 3 seeds (2 1/2 minutes idle, up to 8 loaded);
   part 2 with 5 humans, the same milestones 250/500/1,000/1,500 and all 1,500 labels, but
   in rounds of 250 labels every 1,200 transitions (the first at about 2,000 transitions
   for both methods, the last at about 8,000), a 3 x 64 reward ensemble (at most 20 epochs
   per refit), SAC with (64, 64) hidden layers and a 32-wide encoder, one update per 4
   transitions, 110 APL episodes (random actions for the first 2,000 transitions) / 50
   demonstrations + 16 curious-exploration + 110 FAPL episodes, no validation during
-  training, no held-out reward diagnostics; 3 seeds (a seed costs about 3 1/2 minutes of
-  one core: two runs of 1 1/2 to 2 minutes, most of it SAC updates and reward refits,
-  and eight evaluations of a few seconds). Nothing learns to navigate at this size: the
-  numbers show the pipeline and the shape of the curves, not the paper's result. The
-  JSON's ``wall_s`` is the measured time (docs/preference.md).
+  training, no held-out reward diagnostics; 3 seeds (a seed costs about 3 minutes of one
+  core: two runs of 1 1/4 to 1 1/2 minutes, most of it SAC updates and reward refits, and
+  eight evaluations of a few seconds). Measured: 11 minutes for parts 1 and 2 on the idle
+  2-core machine (the JSON's ``wall_s`` and ``cpu_s``; docs/preference.md). The policies
+  start to reach the goal only after 1,000 labels: the numbers show the pipeline and the
+  shape of the curves, not the paper's result.
 - ``tiny``: seconds, for the end-to-end test only (tests/trainer/test_feedback_bench.py).
 """
 
