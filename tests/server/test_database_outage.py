@@ -219,3 +219,75 @@ def test_only_connection_errors_count_as_the_database_being_unavailable(tmp_path
         holder.rollback()
         holder.close()
     assert not database_unavailable(ValueError("not a database error"))
+
+
+def test_a_fapl_job_waits_through_an_outage_mid_round(private_postgres, tmp_path, served):
+    """The trainer's side: a FAPL job labelled by the service's raters has a round out when
+    the database goes away. Asking and polling get 503 (or no answer); the child trains on
+    and polls again, and once the database is back the round completes and the run ends
+    ``done``, each judgement it used the service's, once. (Were a 5xx not taken
+    as "ask again later", the child would fail and so would the job.)"""
+    from test_service_loop import TINY_FAPL
+
+    from trainer.checkpoint import load_checkpoint
+
+    pg = private_postgres
+    with served(pg.url, tmp_path, "--gold-rate", "0") as s:
+        token_file = tmp_path / "admin-token"
+        token_file.write_text(s.admin_token)
+        headers = {"Authorization": f"Bearer {s.admin_token}"}
+        with httpx.Client(base_url=s.base_url, headers=headers, timeout=30) as c:
+            # long enough that training outlasts the outage and the round after it
+            config = {**TINY_FAPL, "episodes": 40}
+            job = c.post(f"{V}/jobs", json={"kind": "fapl", "config": config}).json()
+        raters = subprocess.Popen(
+            [sys.executable, "-m", "fapl", "rate", "--url", s.base_url, "--token-file",
+             str(token_file), "--synthetic", "2", "--poll", "0.2", "--think-ms", "800"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        )  # fmt: skip
+        runs = tmp_path / "runs"
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "fapl", "worker", "--url", s.base_url, "--token-file",
+             str(token_file), "--runs-dir", str(runs), "--store", str(tmp_path / "store"),
+             "--poll", "0.3", "--heartbeat", "0.5"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        )  # fmt: skip
+        worker_lines = Lines(worker)
+        try:
+            with httpx.Client(base_url=s.base_url, headers=headers, timeout=30) as c:
+
+                def round_out() -> bool:
+                    r = c.get(f"{V}/runs/{job['id']}/status")
+                    return r.status_code == 200 and r.json()["queries"].get("open", 0) > 0
+
+                _wait(round_out, 180, "a round to be asked")
+                pg.stop()
+                time.sleep(OUTAGE_S + 1.0)  # the child polls every 0.2 s meanwhile
+                assert worker.poll() is None and raters.poll() is None
+                pg.start()
+                _wait(lambda: _ready(s.base_url), 30, "the service to be ready again")
+
+                def finished() -> bool:
+                    r = c.get(f"{V}/jobs/{job['id']}")
+                    return r.status_code == 200 and r.json()["status"] in ("done", "failed")
+
+                _wait(finished, 300, "the job to finish")
+                final = c.get(f"{V}/jobs/{job['id']}").json()
+                stored = c.get(
+                    f"{V}/judgements", params={"run_id": job["id"], "limit": 1000}
+                ).json()["judgements"]
+            assert final["status"] == "done", (final, worker_lines.text()[-3000:])
+            log = (runs / f"job-{job['id']}" / "train.log").read_text()
+            assert "Traceback" not in log, log[-3000:]
+            state = load_checkpoint(runs / f"job-{job['id']}").state["reward"]
+            # the round that was out through the outage was completed and fitted
+            assert state["rounds"] >= 1 and state["labels_used"] >= TINY_FAPL["labels_per_round"]
+            assert state["labelled"] and state["pending"] == {}
+            ids = [j["id"] for j in state["judgements"]]
+            assert ids == sorted(set(ids)) and set(ids) <= {j["id"] for j in stored}
+            assert "503 database_unavailable" in worker_lines.text()  # its beats met it too
+        finally:
+            for proc in (worker, raters):
+                if proc.poll() is None:
+                    proc.terminate()
+                    proc.communicate(timeout=60)
