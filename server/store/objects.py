@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import io
 import logging
 import os
 import posixpath
@@ -36,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from server.store.reader import ExactReads
 from server.store.segment import Segment
 from server.store.writer import is_segment_file_name, is_temp_file_name, write_segments
 
@@ -106,7 +106,7 @@ class ObjectFile:
         return RangeFile(self, on_read=on_read)
 
 
-class RangeFile(io.BufferedIOBase):
+class RangeFile(ExactReads):
     """:class:`~server.store.reader.ExactFile` over an fsspec filesystem: each read that
     misses the regions held in memory is one ranged ``cat_file`` of exactly those bytes.
 
@@ -115,10 +115,8 @@ class RangeFile(io.BufferedIOBase):
     """
 
     def __init__(self, obj: ObjectFile, on_read: Callable[[int, int], None] | None = None):
-        super().__init__()
+        super().__init__(obj.size)
         self._obj = obj
-        self._size = obj.size
-        self._pos = 0
         self._regions: list[tuple[int, bytes]] = []
         self._on_read = on_read
 
@@ -163,47 +161,13 @@ class RangeFile(io.BufferedIOBase):
         self._regions.append((start, data))
         return data
 
-    @property
-    def size(self) -> int:
-        return self._size
-
     def identity(self) -> tuple:
         return self._obj.identity
 
-    def read(self, n: int | None = -1) -> bytes:
-        if self.closed:
-            raise ValueError("I/O operation on closed file")
-        if n is None or n < 0:
-            n = max(0, self._size - self._pos)
-        end = min(self._pos + n, self._size)
-        data = self._held(self._pos, end)
-        if data is None:
-            data = self._fetch(self._pos, end)
-        self._pos += len(data)
-        return data
-
-    read1 = read
-
-    def readinto(self, b) -> int:
-        data = self.read(len(b))
-        b[: len(data)] = data
-        return len(data)
-
-    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
-        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
-        if base + offset < 0:
-            raise ValueError(f"negative seek position {base + offset}")
-        self._pos = base + offset
-        return self._pos
-
-    def tell(self) -> int:
-        return self._pos
-
-    def readable(self) -> bool:
-        return True
-
-    def seekable(self) -> bool:
-        return True
+    def _bytes(self, start: int, n: int) -> bytes:
+        end = min(start + n, self._size)
+        data = self._held(start, end)
+        return data if data is not None else self._fetch(start, end)
 
     def close(self) -> None:
         self._regions = []

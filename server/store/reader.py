@@ -84,70 +84,32 @@ class SegmentRef:
         return block_window(self.block, self.block_ns)
 
 
-class ExactFile(io.BufferedIOBase):
-    """A read-only file whose every ``read(n)`` is one ``pread`` of exactly n bytes.
+class ExactReads(io.BufferedIOBase):
+    """The file interface of :class:`ExactFile` and its remote twin
+    (:class:`server.store.objects.RangeFile`): position, seeking and ``read`` on top of the
+    subclass's ``_bytes(start, n)``, which returns (up to) n bytes at ``start`` exactly."""
 
-    Python's buffered files read ahead (8 KiB at a time), so "seek to a chunk and read it"
-    would also pull in bytes of the neighbouring segment, and "read the summary" would
-    touch the end of the last chunk. Reading exactly what the MCAP index points at keeps
-    listing and segment reads to the bytes they need. :meth:`preload` holds one region in
-    memory (the file's tail: metadata records, summary, footer), so parsing the summary's
-    many small records costs one system call. ``on_read(start, end)`` is told of every
-    byte range read from disk (tests use it to prove which bytes a read touched).
-
-    Not a ``RawIOBase`` on purpose: the mcap library wraps raw files in a BufferedReader.
-    """
-
-    def __init__(self, path: str | os.PathLike[str], on_read=None) -> None:
+    def __init__(self, size: int) -> None:
         super().__init__()
-        self._fd = os.open(path, os.O_RDONLY)
-        self._size = os.fstat(self._fd).st_size
+        self._size = size
         self._pos = 0
-        self._cache_start = 0
-        self._cache = b""
-        self._on_read = on_read
 
-    def _pread(self, n: int, offset: int) -> bytes:
-        parts = []
-        while n > 0:
-            part = os.pread(self._fd, n, offset)
-            if not part:
-                break
-            if self._on_read is not None:
-                self._on_read(offset, offset + len(part))
-            parts.append(part)
-            n -= len(part)
-            offset += len(part)
-        return b"".join(parts)
-
-    def preload(self, start: int, end: int) -> bytes:
-        """Read ``[start, end)`` in one go; later reads inside it are served from memory."""
-        start, end = max(0, start), min(end, self._size)
-        self._cache_start, self._cache = start, self._pread(end - start, start)
-        return self._cache
+    def _bytes(self, start: int, n: int) -> bytes:
+        raise NotImplementedError
 
     @property
     def size(self) -> int:
         return self._size
 
-    def identity(self) -> tuple[int, int, int]:
-        """(size, mtime_ns, inode) of the open file: a different file has different ones."""
-        st = os.fstat(self._fd)
-        return (st.st_size, st.st_mtime_ns, st.st_ino)
-
     def will_read_tail(self) -> None:
-        """Nothing to do on a local file (a remote one fetches its tail in one request)."""
+        """Nothing to do here (a remote file fetches its tail in one request)."""
 
     def read(self, n: int | None = -1) -> bytes:
         if self.closed:
             raise ValueError("I/O operation on closed file")
         if n is None or n < 0:
             n = max(0, self._size - self._pos)
-        lo = self._pos - self._cache_start
-        if lo >= 0 and lo + n <= len(self._cache):
-            data = self._cache[lo : lo + n]
-        else:
-            data = self._pread(n, self._pos)
+        data = self._bytes(self._pos, n)
         self._pos += len(data)
         return data
 
@@ -173,6 +135,59 @@ class ExactFile(io.BufferedIOBase):
 
     def seekable(self) -> bool:
         return True
+
+
+class ExactFile(ExactReads):
+    """A read-only file whose every ``read(n)`` is one ``pread`` of exactly n bytes.
+
+    Python's buffered files read ahead (8 KiB at a time), so "seek to a chunk and read it"
+    would also pull in bytes of the neighbouring segment, and "read the summary" would
+    touch the end of the last chunk. Reading exactly what the MCAP index points at keeps
+    listing and segment reads to the bytes they need. :meth:`preload` holds one region in
+    memory (the file's tail: metadata records, summary, footer), so parsing the summary's
+    many small records costs one system call. ``on_read(start, end)`` is told of every
+    byte range read from disk (tests use it to prove which bytes a read touched).
+
+    Not a ``RawIOBase`` on purpose: the mcap library wraps raw files in a BufferedReader.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], on_read=None) -> None:
+        fd = os.open(path, os.O_RDONLY)
+        super().__init__(os.fstat(fd).st_size)
+        self._fd = fd
+        self._cache_start = 0
+        self._cache = b""
+        self._on_read = on_read
+
+    def _pread(self, n: int, offset: int) -> bytes:
+        parts = []
+        while n > 0:
+            part = os.pread(self._fd, n, offset)
+            if not part:
+                break
+            if self._on_read is not None:
+                self._on_read(offset, offset + len(part))
+            parts.append(part)
+            n -= len(part)
+            offset += len(part)
+        return b"".join(parts)
+
+    def preload(self, start: int, end: int) -> bytes:
+        """Read ``[start, end)`` in one go; later reads inside it are served from memory."""
+        start, end = max(0, start), min(end, self._size)
+        self._cache_start, self._cache = start, self._pread(end - start, start)
+        return self._cache
+
+    def identity(self) -> tuple[int, int, int]:
+        """(size, mtime_ns, inode) of the open file: a different file has different ones."""
+        st = os.fstat(self._fd)
+        return (st.st_size, st.st_mtime_ns, st.st_ino)
+
+    def _bytes(self, start: int, n: int) -> bytes:
+        lo = start - self._cache_start
+        if lo >= 0 and lo + n <= len(self._cache):
+            return self._cache[lo : lo + n]
+        return self._pread(n, start)
 
     def close(self) -> None:
         if not self.closed:
