@@ -24,6 +24,8 @@ from collections import Counter
 import httpx
 from conftest import REPO, Lines, store_pairs
 from sqlalchemy import select
+from test_service_loop import TINY_FAPL
+from test_worker import TINY
 
 from server.client import ApiClient
 from server.db import Database
@@ -35,20 +37,9 @@ from server.db.models import Assignment, Query
 PAIRS, K, RATERS = 30, 2, 2
 V = "/api/v1"
 OUTAGE_S = 2.0
-# A SAC job that trains for as long as the test needs (it is cancelled).
-LONG_JOB = {
-    "humans": 2,
-    "episodes": 100_000,
-    "num_envs": 2,
-    "demos": 2,
-    "learning_starts": 0,
-    "buffer_capacity": 5_000,
-    "batch_size": 32,
-    "updates_per_step": 0.25,
-    "eval_every": 0,
-    "tensorboard": False,
-    "sac": {"hidden_sizes": [32, 32]},
-}
+# A SAC job that trains for as long as the test needs (it is cancelled): the worker
+# tests' tiny config, as their cancel test runs it.
+LONG_JOB = {**TINY, "episodes": 100_000, "eval_every": 0}
 
 
 def _wait(predicate, timeout: float, what: str) -> None:
@@ -227,8 +218,6 @@ def test_a_fapl_job_waits_through_an_outage_mid_round(private_postgres, tmp_path
     and polls again, and once the database is back the round completes and the run ends
     ``done``, each judgement it used the service's, once. (Were a 5xx not taken
     as "ask again later", the child would fail and so would the job.)"""
-    from test_service_loop import TINY_FAPL
-
     from trainer.checkpoint import load_checkpoint
 
     pg = private_postgres
