@@ -50,7 +50,8 @@ RUN_DEMO_DIR = "run-demo"
 #: The demo FAPL job ``fapl run`` queues on first use (trainer.config.TrainConfig fields):
 #: the paper's method at a demo's size -- 20 scripted demonstrations, 40 episodes of curious
 #: exploration, then rounds of 10 pairs for the service's raters (one judgement each; a
-#: round closes when all are judged or after 5 minutes with at least one) until 200 labels.
+#: round closes when all are judged or after 5 minutes with at least one) until 200 labels;
+#: a round still out when the episodes end is waited for up to 2 minutes.
 DEMO_JOB = {
     "algo": "fapl",
     "rater": "service",
@@ -62,6 +63,7 @@ DEMO_JOB = {
     "labels_per_round": 10,
     "round_every": 2_000,
     "round_timeout": 300.0,
+    "end_wait": 120.0,
     "eval_every": 100,
     "eval_episodes": 20,
 }

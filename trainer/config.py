@@ -266,6 +266,17 @@ class TrainConfig:
         ),
     )
     """rater "service": pairs that must have a judgement before a timed-out round closes."""
+    end_wait: float = field(
+        default=0.0,
+        metadata=flag(
+            "--rater service: seconds a run whose episodes are done waits for its open round",
+            PREFERENCE,
+        ),
+    )
+    """rater "service": when the episode budget ends while a round's pairs are out, wait up
+    to this many seconds for them to be judged (the round then closes as any other: refit,
+    relabel, the summary counts its labels); what is still open after it is withdrawn. 0:
+    withdraw at once (nobody labels for a finished run either way)."""
     poll_every: float = field(
         default=2.0,
         metadata=flag("--rater service: seconds between polls for judgements", PREFERENCE),
@@ -476,7 +487,7 @@ class TrainConfig:
                     f"None or increasing label counts in 1 .. labels ({self.labels}), with "
                     f"algo 'fapl' or 'apl'",
                 )
-        for name in ("round_timeout", "poll_every"):
+        for name in ("round_timeout", "poll_every", "end_wait"):
             v = getattr(self, name)
             if (
                 isinstance(v, bool)

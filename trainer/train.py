@@ -721,6 +721,18 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             ):
                 checkpoint()
 
+        if pref is not None and pref.waiting and cfg.end_wait > 0:
+            # the episodes are done but pairs are out: give their raters end_wait seconds
+            bar.announce(
+                f"episodes done; waiting up to {cfg.end_wait:g} s for the round still out: "
+                + pref.waiting_line()
+            )
+            until = time.monotonic() + cfg.end_wait
+            while pref.waiting and time.monotonic() < until:
+                if stop.signum is not None:
+                    stop_here()
+                time.sleep(min(cfg.poll_every, max(until - time.monotonic(), 0.0)))
+                preference_round()
         if pref is not None:
             pref.finish()  # withdraw a round still waiting: the run will not read it
             if pref.labels_used >= cfg.labels:  # no round comes any more: the last policy

@@ -42,6 +42,7 @@ TINY_DEMO_JOB = {
     "episodes": 6, "learning_starts": 0, "buffer_capacity": 4000, "batch_size": 16,
     "updates_per_step": 0.25, "eval_every": 0, "tensorboard": False, "segment_length": 10,
     "labels": 4, "labels_per_round": 2, "round_every": 50, "poll_every": 0.2,
+    "end_wait": 120,  # the episodes take a second: wait for the rater's first judgements
     "reward_hidden": 16, "reward_epochs": 3, "heldout_segments": 0,
     "sac": {"hidden_sizes": [16, 16]},
 }  # fmt: skip
