@@ -34,6 +34,13 @@ sets the run's ``service_url`` (its own ``--url``), ``service_run`` (the job's i
 ``service_store`` (its ``--store``, the segment store the service replays from) and hands
 the child its token in FAPL_TOKEN; the child publishes the pairs to the store, registers
 them as the job's queries and polls the judgements back.
+
+Kind ``experiment-run``: one run of ``fapl experiment paper --url``
+(:mod:`trainer.experiment.jobs`). Its directory is the experiment's own
+``DIR/runs/<method>-<humans>`` (not ``RUNS_DIR``), which this worker must reach at the path
+the job names (a shared filesystem): it refuses the job, saying so, when it cannot; the
+child runs :func:`trainer.experiment.paper.run_single` there, with the same lock, log,
+heartbeats, cancel and takeover as a training job.
 """
 
 from __future__ import annotations
@@ -55,10 +62,14 @@ from typing import Any
 
 from server.settings import store_location
 
-__all__ = ["KINDS", "register", "run_job", "work"]
+__all__ = ["KINDS", "TRAINING_KINDS", "EXPERIMENT_RUN", "register", "run_job", "work"]
 
+#: Training job kinds (TrainConfig's algos; the operators' launch form offers these).
+TRAINING_KINDS = ("sac", "fapl", "apl")
+#: One run of ``fapl experiment paper --url`` (:mod:`trainer.experiment.jobs`).
+EXPERIMENT_RUN = "experiment-run"
 #: Job kinds a worker can run.
-KINDS = ("sac", "fapl", "apl")
+KINDS = (*TRAINING_KINDS, EXPERIMENT_RUN)
 #: Seconds between attempts while the service cannot answer.
 _RETRY_S = 2.0
 _PROGRESS = re.compile(r"episodes?\s+(\d+)\s*/\s*(\d+)")
@@ -200,6 +211,7 @@ def work(
     # before the first claim: a lease must not run out while the worker imports, or another
     # worker takes the job over from one that is only starting it.
     import trainer.config  # noqa: F401
+    import trainer.experiment.jobs  # noqa: F401
 
     try:
         _say(f"{name} polling {api.base_url} for jobs every {poll_s:g} s")
@@ -327,38 +339,17 @@ def run_job(
             api.report_status, job, "failed", f"this worker cannot run jobs of kind {job.kind!r}"
         )
         return "failed"
-    out = (runs_dir / f"job-{job.id}").resolve()
-    from trainer.config import TrainConfig
-
-    if job.config.get("algo", job.kind) != job.kind:
-        message = f"bad config: algo {job.config['algo']!r} in a job of kind {job.kind!r}"
-        patiently(api.report_status, job, "failed", message)
-        _say(f"job {job.id}: failed, {message}")
-        return "failed"
-    config = {**job.config, "algo": job.kind, "out": str(out)}
-    env = None
-    if job.kind != "sac" and config.get("rater") == "service":
-        if store is None:
-            message = "bad config: rater 'service' needs a worker started with --store"
-            patiently(api.report_status, job, "failed", message)
-            _say(f"job {job.id}: failed, {message}")
-            return "failed"
-        config.update(
-            service_url=api.base_url,
-            service_run=job.id,
-            service_store=store if isinstance(store, str) else str(store.resolve()),
-        )
-        env = {**os.environ, "FAPL_TOKEN": api.token or ""}
+    prepare = _prepare_experiment_run if job.kind == EXPERIMENT_RUN else _prepare_training
     try:  # a bad config fails the job with the field's name, before any child starts
-        TrainConfig.from_dict(config)
-    except (TypeError, ValueError) as exc:
-        patiently(api.report_status, job, "failed", f"bad config: {exc}")
-        _say(f"job {job.id}: failed, bad config: {exc}")
+        out, config, env = prepare(api, job, runs_dir, store)
+    except _Refused as exc:
+        patiently(api.report_status, job, "failed", str(exc))
+        _say(f"job {job.id}: failed, {exc}")
         return "failed"
-    out.mkdir(parents=True, exist_ok=True)
     spec = out / "job.json"
     resume = (out / "checkpoint").exists()
-    spec.write_text(json.dumps({"config": config}))  # the child decides on resuming
+    # the child decides on resuming
+    spec.write_text(json.dumps({"kind": job.kind, "out": str(out), "config": config}))
     how = "resuming from its checkpoint" if resume else "starting"
     _say(f"job {job.id} ({job.kind}, attempt {job.attempt}): {how} in {out}")
     # The child writes to a log file in its run directory, not to a pipe: a pipe whose
@@ -457,6 +448,57 @@ def run_job(
     return status
 
 
+class _Refused(Exception):
+    """This worker does not start the job (a bad config, a directory it cannot reach): the
+    job fails with this message."""
+
+
+def _prepare_training(
+    api: Any, job: Any, runs_dir: Path, store: Path | str | None
+) -> tuple[Path, dict[str, Any], dict[str, str] | None]:
+    """A ``sac`` / ``fapl`` / ``apl`` job's run directory, child config (TrainConfig
+    fields) and child environment (None: the worker's)."""
+    from trainer.config import TrainConfig
+
+    out = (runs_dir / f"job-{job.id}").resolve()
+    if job.config.get("algo", job.kind) != job.kind:
+        raise _Refused(f"bad config: algo {job.config['algo']!r} in a job of kind {job.kind!r}")
+    config = {**job.config, "algo": job.kind, "out": str(out)}
+    env = None
+    if job.kind != "sac" and config.get("rater") == "service":
+        if store is None:
+            raise _Refused("bad config: rater 'service' needs a worker started with --store")
+        config.update(
+            service_url=api.base_url,
+            service_run=job.id,
+            service_store=store if isinstance(store, str) else str(store.resolve()),
+        )
+        env = {**os.environ, "FAPL_TOKEN": api.token or ""}
+    try:
+        TrainConfig.from_dict(config)
+    except (TypeError, ValueError) as exc:
+        raise _Refused(f"bad config: {exc}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    return out, config, env
+
+
+def _prepare_experiment_run(
+    api: Any, job: Any, runs_dir: Path, store: Path | str | None
+) -> tuple[Path, dict[str, Any], None]:
+    """An ``experiment-run`` job's run directory (the experiment's own
+    ``DIR/runs/<method>-<humans>``, which this worker must reach) and config."""
+    from trainer.experiment.jobs import parse, unreachable
+
+    try:
+        exp, run, experiment_id = parse(job.config)
+    except ValueError as exc:
+        raise _Refused(f"bad config: {exc}") from None
+    why = unreachable(exp, experiment_id)
+    if why is not None:
+        raise _Refused(why)
+    return exp.run_dir(run), dict(job.config), None
+
+
 class _Stopped(Exception):
     """A SIGTERM before training started: nothing to checkpoint, stop now."""
 
@@ -484,7 +526,8 @@ def _child(spec_path: Path) -> int:
     signal.signal(signal.SIGTERM, _stop_early)
     exit_with_parent()  # a worker killed with -9: this child checkpoints and stops
     spec = json.loads(spec_path.read_text())
-    out = Path(spec["config"]["out"])
+    out = Path(spec.get("out") or spec["config"]["out"])
+    experiment = spec.get("kind") == EXPERIMENT_RUN
     pid = os.getpid()
     try:
         with open(out / "train.lock", "a") as lock:
@@ -495,11 +538,24 @@ def _child(spec_path: Path) -> int:
                 fcntl.flock(lock, fcntl.LOCK_EX)
             print(f"training process {pid} holds {out}", flush=True)
             try:
-                summary = _train_job(spec, out)
+                if experiment:
+                    from trainer.experiment.jobs import run_child
+
+                    summary = run_child(spec["config"])
+                else:
+                    summary = _train_job(spec, out)
             finally:
                 print(f"training process {pid} releases {out}", flush=True)
     except _Stopped as exc:
-        print(f"training process {pid}: {exc} before training started; stopped", flush=True)
+        if experiment:  # a baseline's training or an evaluation: the next attempt redoes it
+            print(f"run process {pid}: {exc}; stopped (the next attempt continues)", flush=True)
+        else:
+            print(f"training process {pid}: {exc} before training started; stopped", flush=True)
+        return 143
+    except KeyboardInterrupt as exc:  # TrainingInterrupted: APL / FAPL checkpointed
+        if not experiment:
+            raise
+        print(f"run process {pid}: {exc}; stopped (the next attempt resumes)", flush=True)
         return 143
     print(summary, flush=True)  # the last line: the job's message once it is done
     return 0

@@ -127,11 +127,11 @@ def test_a_worker_runs_an_apl_job_and_fails_one_naming_another_algo(service, tmp
     assert failed["status"] == "failed" and "algo 'sac'" in failed["message"], failed
 
 
-def test_the_ui_offers_the_job_kinds_workers_run():
-    from trainer.worker import KINDS
+def test_the_ui_offers_the_training_kinds_workers_run():
+    from trainer.worker import KINDS, TRAINING_KINDS
     from web.operator import JOB_KINDS
 
-    assert JOB_KINDS == KINDS
+    assert JOB_KINDS == TRAINING_KINDS and set(TRAINING_KINDS) < set(KINDS)
 
 
 @pytest.mark.parametrize("rater", ["service", "synthetic"])

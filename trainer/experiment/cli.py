@@ -6,6 +6,7 @@ Heavy imports happen in the handler, so ``fapl --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import signal
 import sys
@@ -57,7 +58,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "own numbers, learning curves, CPU, seeds, wall times), DIR/results.json and PNG "
             "plots. Each run lives in DIR/runs/<method>-<humans>/. Run the same command again "
             "to resume: finished runs are skipped, APL/FAPL training resumes from its "
-            "checkpoint, an unfinished baseline training starts again. Ctrl-C stops cleanly."
+            "checkpoint, an unfinished baseline training starts again. Ctrl-C stops cleanly. "
+            "With --url the runs are jobs of that service instead, spread over its workers "
+            "(fapl worker): DIR must then be shared with every worker at the same path (one "
+            "machine, or a shared filesystem); a worker that cannot reach it fails the job "
+            "saying so."
         ),
     )
     q.add_argument(
@@ -76,6 +81,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="N,N,...",
         help="crowd sizes (default: the budget's; full and small 5,10,15)",
     )
+    q.add_argument(
+        "--url",
+        default=None,
+        help="run each unfinished run as an experiment-run job of the labelling service at "
+        "URL, spread over its workers (fapl worker; docs/experiment.md); waits for them, "
+        "then writes the report. Jobs already queued or running for a run are reused. DIR "
+        "must be the same directory for this host and the workers (same path, shared "
+        "filesystem). Default: every run here, one after the other",
+    )
+    q.add_argument(
+        "--token-file",
+        type=Path,
+        default=None,
+        help="with --url: file holding an operator or admin token (else env FAPL_TOKEN)",
+    )
     p.set_defaults(handler=_paper)
 
 
@@ -83,13 +103,55 @@ def _sigterm(signum, frame):  # SIGTERM stops like Ctrl-C (train() has its own w
     raise KeyboardInterrupt
 
 
+def _token(args: argparse.Namespace) -> str | None:
+    if args.token_file is not None:
+        try:
+            return args.token_file.read_text().strip()
+        except OSError as exc:
+            raise SystemExit(f"fapl experiment: cannot read --token-file: {exc}") from None
+    return os.environ.get("FAPL_TOKEN")
+
+
 def _paper(args: argparse.Namespace) -> int:
     from trainer.experiment.budgets import BUDGETS
-    from trainer.experiment.paper import ExperimentMismatch, run_experiment
 
     budget = BUDGETS[args.budget]
     argv = getattr(args, "argv", None)
     command = shlex.join(["fapl", *argv]) if argv is not None else "fapl experiment paper"
+    if args.url is None:
+        if args.token_file is not None:
+            print("fapl experiment: error: --token-file goes with --url", file=sys.stderr)
+            return 2
+        return _run(args, budget, command, None)
+    from server.client import ApiClient, ApiError, ApiUnreachable
+
+    token = _token(args)
+    if not token:
+        print(
+            "fapl experiment: error: --url needs an operator token: give --token-file or set "
+            "FAPL_TOKEN",
+            file=sys.stderr,
+        )
+        return 2
+    with ApiClient(args.url, token) as api:
+        try:
+            me = api.me()
+        except (ApiError, ApiUnreachable) as exc:
+            print(f"fapl experiment: error: the service at {args.url}: {exc}", file=sys.stderr)
+            return 2
+        if not me.has_role("operator"):
+            print(
+                f"fapl experiment: error: the token is {me.name!r}'s, a {me.role}: submitting "
+                "jobs takes an operator or admin token",
+                file=sys.stderr,
+            )
+            return 2
+        return _run(args, budget, command, api)
+
+
+def _run(args: argparse.Namespace, budget, command: str, api) -> int:
+    from trainer.experiment.jobs import RunFailed
+    from trainer.experiment.paper import ExperimentMismatch, run_experiment
 
     def say(line: str) -> None:
         print(line, flush=True)
@@ -97,12 +159,30 @@ def _paper(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
         run_experiment(
-            args.out, budget, humans=args.humans, seed=args.seed, command=command, say=say
+            args.out, budget, humans=args.humans, seed=args.seed, command=command, say=say, api=api
         )
     except ExperimentMismatch as exc:
         print(f"fapl experiment: error: {exc}", file=sys.stderr)
         return 2
+    except RunFailed as exc:
+        print(
+            f"fapl experiment: error: {exc}\nThe other runs' jobs stay queued or running on "
+            f"the workers. Fix the cause, then run the same command again: finished runs are "
+            f"skipped, queued and running jobs reused, the failed run submitted again:\n"
+            f"  {command}",
+            file=sys.stderr,
+        )
+        return 1
     except KeyboardInterrupt:
+        if api is not None:
+            print(
+                f"fapl experiment: stopped waiting. The runs' jobs stay queued or running on "
+                f"the service's workers; run the same command again to wait for them and "
+                f"write the report (finished runs are skipped, queued and running jobs "
+                f"reused, none submitted twice):\n  {command}",
+                file=sys.stderr,
+            )
+            return 130
         print(
             f"fapl experiment: stopped. Finished runs are kept and an interrupted APL/FAPL "
             f"training has its checkpoint; run the same command again to continue:\n  {command}",

@@ -19,6 +19,11 @@ result as a run that never stopped); a baseline whose training stopped starts ag
 scratch (``fapl baseline`` has no checkpoint; its training is the cheaper part); a run
 whose training finished but whose evaluation did not is only evaluated.
 
+Where the runs run: one after the other in this process (:meth:`Experiment.run_all`), or
+as jobs of the labelling service's workers (``--url``: :mod:`trainer.experiment.jobs`, one
+``experiment-run`` job per unfinished run); either way each run is :meth:`Experiment.run_one`
+into the same directory, so both give the same results.
+
 Test cases: ``fapl`` cases ``TEST_FIRST_CASE ..`` + test_episodes (the same for every
 method; each training run validates on cases 0 .. eval_episodes - 1).
 """
@@ -31,6 +36,7 @@ import math
 import os
 import shutil
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +44,15 @@ from typing import Any
 
 from trainer.experiment.budgets import TEST_FIRST_CASE, Budget, baseline_config, train_config
 
-__all__ = ["METHODS", "Run", "plan", "run_experiment", "ExperimentMismatch", "learning_curve"]
+__all__ = [
+    "METHODS",
+    "Run",
+    "plan",
+    "run_experiment",
+    "run_single",
+    "ExperimentMismatch",
+    "learning_curve",
+]
 
 #: The methods in table order.
 METHODS = ("orca", "cadrl", "sarl", "rgl", "apl", "fapl")
@@ -163,15 +177,29 @@ class Experiment:
     """Runs the plan into ``out``; ``say`` gets the progress lines."""
 
     def __init__(
-        self, out: Path, budget: Budget, humans: tuple[int, ...], seed: int, say: Callable
+        self,
+        out: Path,
+        budget: Budget,
+        humans: tuple[int, ...],
+        seed: int,
+        say: Callable,
+        runs: list[Run] | None = None,
     ) -> None:
         self.out = Path(out)
         self.budget = budget
         self.humans = humans
         self.seed = seed
         self.say = say
-        self.runs = plan(humans)
+        self.runs = plan(humans) if runs is None else runs
         self.t0 = time.monotonic()
+
+    def run_dir(self, run: Run) -> Path:
+        return self.out / "runs" / run.name
+
+    def finished(self, run: Run) -> dict[str, Any] | None:
+        """The run's run.json, if it finished."""
+        final = self.run_dir(run) / "run.json"
+        return json.loads(final.read_text()) if final.is_file() else None
 
     def _line(self, i: int, run: Run, text: str) -> None:
         self.say(
@@ -185,7 +213,7 @@ class Experiment:
         return done
 
     def run_one(self, i: int, run: Run) -> dict[str, Any]:
-        d = self.out / "runs" / run.name
+        d = self.run_dir(run)
         final = d / "run.json"
         if final.is_file():
             self._line(i, run, f"finished earlier, skipped ({final})")
@@ -335,11 +363,18 @@ def run_experiment(
     seed: int = 0,
     command: str = "",
     say: Callable[[str], None] = print,
+    api: Any = None,
+    poll_s: float | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the experiment into ``out`` and write its report; returns the
     results (results.json's content). Raises :class:`ExperimentMismatch` when ``out``
     holds another budget or seed; KeyboardInterrupt passes through (finished runs and
-    checkpoints stay)."""
+    checkpoints stay).
+
+    With ``api`` (a :class:`server.client.ApiClient` with an operator token) the runs are
+    the service's jobs (:func:`trainer.experiment.jobs.run_remote`, polling every
+    ``poll_s`` s, default its ``POLL_S``; a failed one raises :class:`trainer.experiment.jobs.RunFailed`), else
+    they run here, one after the other."""
     import torch
 
     from fapl.machine import cpu_info
@@ -348,8 +383,12 @@ def run_experiment(
     humans = tuple(budget.humans if humans is None else humans)
     out = Path(out)
     meta = _check_same(out, budget, seed)
+    # what the runs' jobs name, so that a worker knows it sees this experiment's DIR
+    meta.setdefault("id", uuid.uuid4().hex)
     out.mkdir(parents=True, exist_ok=True)
     invocation = {"command": command, "date": _now(), "cpu": cpu_info(), "humans": list(humans)}
+    if api is not None:
+        invocation["service"] = api.base_url
     meta["invocations"].append(invocation)
     meta["budget"]["humans"] = sorted(set(meta["budget"]["humans"]) | set(humans))
     write_json(out / "experiment.json", meta)
@@ -361,10 +400,25 @@ def run_experiment(
     )
     t0 = time.monotonic()
     try:
-        results = exp.run_all()
+        if api is None:
+            results = exp.run_all()
+        else:
+            from trainer.experiment.jobs import run_remote
+
+            results = run_remote(api, exp, meta["id"], poll_s=poll_s)
     finally:
         invocation["wall_s"] = time.monotonic() - t0
         write_json(out / "experiment.json", meta)
     payload = write_report(out, budget, humans, seed, results, meta)
     say(f"report: {out / 'report.md'} (total {_hms(time.monotonic() - t0)})")
     return payload
+
+
+def run_single(out: Path, budget: Budget, seed: int, run: Run, say: Callable) -> dict[str, Any]:
+    """One run of the experiment in ``out`` (an ``experiment-run`` job's process): exactly
+    what :func:`run_experiment` does for it, so both give the same results; returns its
+    run.json's content."""
+    import torch
+
+    torch.set_num_threads(1)  # as run_experiment: the same arithmetic, bit for bit
+    return Experiment(out, budget, (run.humans,), seed, say, runs=[run]).run_one(1, run)

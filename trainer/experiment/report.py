@@ -195,6 +195,21 @@ def _hms(seconds: float) -> str:
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
+def _where(invocation: dict[str, Any], runs: dict[str, dict[str, Any]]) -> list[str]:
+    """The header line naming the workers, when this invocation ran the runs as jobs."""
+    if "service" not in invocation:
+        return []
+    by: dict[str, list[str]] = {}
+    for name, r in runs.items():
+        if "job" in r:
+            by.setdefault(r["job"]["worker"], []).append(name)
+    workers = "; ".join(f"{w}: {', '.join(names)}" for w, names in sorted(by.items()))
+    return [
+        f"- runs: jobs of the service at {invocation['service']} (the CPU above is the "
+        f"submitting host's); run by this invocation's workers: {workers or 'none'}"
+    ]
+
+
 def write_report(
     out: Path,
     budget: Budget,
@@ -229,6 +244,7 @@ def write_report(
         f"- date: {last['date']} (this invocation; all: results.json `invocations`)",
         f"- CPU: {cpu['cpu_model']} ({cpu['cpu_count']} CPUs usable; flags "
         f"{', '.join(cpu['cpu_flags']) or 'none'})",
+        *_where(last, runs),
         f"- seed: {seed} for every training run (networks, environments, demonstrations, "
         "rater); test cases: the `fapl` preset's cases "
         f"{TEST_FIRST_CASE}..{TEST_FIRST_CASE + k - 1} (`default_rng([2022, k])`), the same "
