@@ -29,8 +29,8 @@ CURVES = {
     "reward_model_accuracy": "reward-model accuracy",
     "labels_used": "labels used",
 }
-#: What `fapl worker` runs today (trainer.worker.KINDS; web never imports trainer, a test
-#: keeps the two equal).
+#: The training kinds `fapl worker` runs (trainer.worker.TRAINING_KINDS; web never imports
+#: trainer, a test keeps the two equal; its experiment-run jobs come from fapl experiment).
 JOB_KINDS = ("sac", "fapl", "apl")
 
 

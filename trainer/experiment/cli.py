@@ -94,6 +94,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--token-file",
         type=Path,
         default=None,
+        metavar="FILE",
         help="with --url: file holding an operator or admin token (else env FAPL_TOKEN)",
     )
     p.set_defaults(handler=_paper)
