@@ -1,6 +1,6 @@
 """``fapl experiment paper --url``: the experiment's runs as ``experiment-run`` jobs of a
-real service. Two real workers share the tiny experiment's runs and a baseline's and
-FAPL's run again in this process give the same numbers bit for bit, so the same report; a failed run fails the command with its reason, the same command
+real service. Two real workers run a baseline's and FAPL's runs of the tiny experiment:
+the same numbers as in this process, bit for bit, so the same report; a failed run fails the command with its reason, the same command
 again reuses the queued jobs (none twice) and Ctrl-C leaves them queued; a worker that
 cannot reach the experiment directory refuses the job, saying so."""
 
@@ -47,9 +47,8 @@ def _tables(md: str) -> str:
     return md.split("## Table 1", 1)[1].split("## Learning curves", 1)[0]
 
 
-@pytest.mark.long  # six worker processes on two workers: under a minute
 @pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # the queue: the next test
-def test_two_workers_share_the_runs_and_the_report_is_the_in_process_one(
+def test_two_workers_run_the_runs_and_the_report_is_the_in_process_one(
     service, tmp_path, capsys, monkeypatch
 ):
     s, c, token_file = service
@@ -84,8 +83,18 @@ def test_two_workers_share_the_runs_and_the_report_is_the_in_process_one(
     logs = [Lines(w) for w in workers]
     out = tmp_path / "exp"
     try:
-        for log in logs:  # both poll before the first job is there: both get some
+        # the whole experiment in this process (meanwhile the workers start), then a
+        # baseline's and FAPL's runs again as jobs (each job is a process of its own that
+        # imports PyTorch: the other runs are kept, to keep this test short)
+        assert main(_argv(out)) == 0
+        local = json.loads((out / "results.json").read_text())["runs"]
+        local_md = (out / "report.md").read_text()
+        again = ("sarl-2", "fapl-2")
+        for name in again:
+            shutil.rmtree(out / "runs" / name)
+        for log in logs:  # both poll before the first job is there: both get one
             log.wait_for("polling", timeout=120)
+        capsys.readouterr()
         url = ["--url", s.base_url, "--token-file", str(token_file)]
         assert main(_argv(out, *url)) == 0
     finally:
@@ -94,41 +103,32 @@ def test_two_workers_share_the_runs_and_the_report_is_the_in_process_one(
         for w in workers:
             w.wait(timeout=60)
     said = capsys.readouterr().out
+    assert said.count("finished earlier, skipped") == len(METHODS) - len(again)
     ours = _ours(c)
-    assert len(ours) == len(METHODS) and {j["status"] for j in ours} == {"done"}, ours
+    assert len(ours) == len(again) and {j["status"] for j in ours} == {"done"}, ours
     assert {j["worker"] for j in ours} == {"w1", "w2"}, [log.text() for log in logs]
     for j in ours:
         name = f"{j['config']['method']}-{j['config']['humans']}"
-        assert f"done on {j['worker']} (job {j['id']})" in said, said
+        assert f"{name}: done on {j['worker']} (job {j['id']})" in said, said
         assert j["message"].endswith(str(out.resolve() / "runs" / name / "run.json"))
-    assert "jobs: 0/6 done" in said and "running on w" in said
+    assert "jobs: 4/6 done" in said and "-2 running on w" in said
 
+    # as jobs, the same numbers bit for bit, so the same report
     remote = json.loads((out / "results.json").read_text())["runs"]
-    assert sorted(remote) == sorted(f"{m}-2" for m in METHODS)
-    assert {r["job"]["worker"] for r in remote.values()} == {"w1", "w2"}
-    md = (out / "report.md").read_text()
-    assert f"jobs of the service at {s.base_url}" in md and "w1: " in md and "w2: " in md
-
-    # a baseline and a preference run again in this process, from scratch (the other runs
-    # are skipped: the in-process test runs them all, test_experiment): the same numbers,
-    # bit for bit, so the same report
-    for name in ("sarl-2", "fapl-2"):
-        shutil.rmtree(out / "runs" / name)
-    capsys.readouterr()
-    assert main(_argv(out)) == 0
-    assert capsys.readouterr().out.count("finished earlier, skipped") == len(METHODS) - 2
-    local = json.loads((out / "results.json").read_text())["runs"]
-    for name in ("sarl-2", "fapl-2"):
-        assert "job" not in local[name] and local[name]["attempts"] == 1
+    assert sorted(remote) == sorted(local) == sorted(f"{m}-2" for m in METHODS)
+    for name in again:
+        assert remote[name]["job"]["worker"] in ("w1", "w2")
         for key in ("metrics", "intervals", "learning_curve", "config", "test_cases"):
-            assert local[name][key] == remote[name][key], (name, key)
-    assert _tables((out / "report.md").read_text()) == _tables(md)
+            assert remote[name][key] == local[name][key], (name, key)
+    md = (out / "report.md").read_text()
+    assert _tables(md) == _tables(local_md)
+    assert f"jobs of the service at {s.base_url}" in md and "w1: " in md and "w2: " in md
 
     # again: every run is finished, nothing is submitted
     capsys.readouterr()
-    assert main(_argv(out, "--url", s.base_url, "--token-file", str(token_file))) == 0
+    assert main(_argv(out, *url)) == 0
     assert capsys.readouterr().out.count("finished earlier, skipped") == len(METHODS)
-    assert len(_ours(c)) == len(METHODS)
+    assert len(_ours(c)) == len(again)
 
 
 @pytest.mark.parametrize(
@@ -138,6 +138,7 @@ def test_a_failed_run_fails_the_command_and_the_same_command_reuses_the_queued_j
     service, tmp_path, capsys, monkeypatch
 ):
     s, c, _ = service
+    monkeypatch.setattr(experiment_jobs, "POLL_S", 0.2)
     out = tmp_path / "exp"
     argv = _argv(out, "--url", s.base_url)
     monkeypatch.delenv("FAPL_TOKEN", raising=False)

@@ -154,6 +154,12 @@ def _run(args: argparse.Namespace, budget, command: str, api) -> int:
     from trainer.experiment.jobs import RunFailed
     from trainer.experiment.paper import ExperimentMismatch, run_experiment
 
+    refused: tuple[type[Exception], ...] = ()
+    if api is not None:
+        from server.client import ApiError
+
+        refused = (ApiError,)
+
     def say(line: str) -> None:
         print(line, flush=True)
 
@@ -171,6 +177,13 @@ def _run(args: argparse.Namespace, budget, command: str, api) -> int:
             f"the workers. Fix the cause, then run the same command again: finished runs are "
             f"skipped, queued and running jobs reused, the failed run submitted again:\n"
             f"  {command}",
+            file=sys.stderr,
+        )
+        return 1
+    except refused as exc:  # e.g. 403: the service will not take the jobs
+        print(
+            f"fapl experiment: error: the service at {args.url}: {exc}; the jobs submitted so "
+            f"far stay queued (the same command again reuses them)",
             file=sys.stderr,
         )
         return 1

@@ -163,12 +163,28 @@ def run_remote(
     api: Any, exp: Experiment, experiment_id: str, *, poll_s: float | None = None
 ) -> list[dict[str, Any]]:
     """The experiment's runs as jobs of the service ``api`` talks to (module docstring),
-    looking at them every ``poll_s`` s (:data:`POLL_S`); returns every run's run.json content in plan order once all are done. Raises
-    :class:`RunFailed` for a failed or cancelled job; KeyboardInterrupt leaves the jobs
-    queued or running."""
+    looking at them every ``poll_s`` s (:data:`POLL_S`); returns every run's run.json
+    content in plan order once all are done. Raises :class:`RunFailed` for a failed or
+    cancelled job; KeyboardInterrupt leaves the jobs queued or running."""
     from server.client import TRANSIENT
 
     say, n = exp.say, len(exp.runs)
+    pause = POLL_S if poll_s is None else poll_s
+
+    def patiently(call: Any, *args: Any) -> Any:
+        """``call`` again every ``pause`` s while the service cannot answer (down, or its
+        database is: 503); a job whose creation was answered by no one may then be
+        submitted twice: its second run finds the first one's run.json and is skipped."""
+        warned = False
+        while True:
+            try:
+                return call(*args)
+            except TRANSIENT as exc:
+                if not warned:
+                    say(f"the service cannot answer ({exc}); retrying every {pause:g} s")
+                    warned = True
+            _sleep(pause)
+
     results: dict[str, dict[str, Any]] = {}
     todo: dict[str, tuple[int, Run]] = {}
     for i, run in enumerate(exp.runs, 1):
@@ -179,12 +195,12 @@ def run_remote(
         else:
             todo[run.name] = (i, run)
     wanted = {name: job_config(experiment_id, exp, run) for name, (_, run) in todo.items()}
-    jobs = _live_jobs(api, wanted)
+    jobs = patiently(_live_jobs, api, wanted)
     for name, (i, run) in todo.items():
         if name in jobs:
             exp._line(i, run, f"reusing job {jobs[name].id} ({_state(jobs[name])})")
         else:
-            jobs[name] = api.create_job(KIND, wanted[name])
+            jobs[name] = patiently(api.create_job, KIND, wanted[name])
             exp._line(i, run, f"submitted as job {jobs[name].id}")
     if todo:
         say(
@@ -194,17 +210,9 @@ def run_remote(
     seen: dict[str, tuple] = {}
     done_at: dict[str, float] = {}
     last_summary = ""
-    warned = False
     while todo:
         for name, (i, run) in list(todo.items()):
-            try:
-                job = api.get_job(jobs[name].id)
-            except TRANSIENT as exc:
-                if not warned:
-                    say(f"the service cannot answer ({exc}); retrying")
-                    warned = True
-                break
-            warned = False
+            job = patiently(api.get_job, jobs[name].id)
             jobs[name] = job
             key = (job.status, job.worker, job.attempt)
             if key != seen.get(name) and job.status != "done":
@@ -240,14 +248,18 @@ def run_remote(
                 f"collision {m['collision_rate']:.2f} time-out {m['timeout_rate']:.2f} "
                 f"discomfort {m['discomfort_frequency']:.3f}",
             )
-        states = [jobs[name].status for name in todo]
+        running = [
+            f"{name} {_state(jobs[name])}" for name in todo if jobs[name].status == "running"
+        ]
+        queued = sum(jobs[name].status == "queued" for name in todo)
         summary = (
-            f"jobs: {len(results)}/{n} done, {states.count('running')} running, "
-            f"{states.count('queued')} queued"
+            f"jobs: {len(results)}/{n} done, {len(running)} running"
+            + (f" ({', '.join(running)})" if running else "")
+            + f", {queued} queued"
         )
         if todo and summary != last_summary:
             say(summary)
             last_summary = summary
         if todo:
-            _sleep(POLL_S if poll_s is None else poll_s)
+            _sleep(pause)
     return [results[run.name] for run in exp.runs]
