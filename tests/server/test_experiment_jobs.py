@@ -111,7 +111,8 @@ def test_two_workers_run_the_runs_and_the_report_is_the_in_process_one(
         name = f"{j['config']['method']}-{j['config']['humans']}"
         assert f"{name}: done on {j['worker']} (job {j['id']})" in said, said
         assert j["message"].endswith(str(out.resolve() / "runs" / name / "run.json"))
-    assert "jobs: 4/6 done" in said and "-2 running on w" in said
+    n = len(METHODS)
+    assert f"jobs: {n - len(again)}/{n} done" in said and "-2 running on w" in said
 
     # as jobs, the same numbers bit for bit, so the same report
     remote = json.loads((out / "results.json").read_text())["runs"]
