@@ -11,6 +11,7 @@ Layout of ``OUT``::
         eval.json             the test evaluation, fapl eval's JSON
         wall.json             seconds spent training / evaluating, over all attempts
         run.json              written last: the run is finished
+        job.json, train.log, train.lock   a run that was a job (--url): the worker's
     report.md, results.json, *.png
 
 Resuming (run the same command again): a run with ``run.json`` is skipped; an APL / FAPL
