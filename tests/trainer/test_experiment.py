@@ -47,7 +47,8 @@ def test_tiny_experiment_end_to_end_resumes_and_skips(tmp_path, capsys):
     argv = ["experiment", "paper", "--budget", "tiny", "--out", str(out), "--humans", "2"]
     assert main(argv) == 0
     said = capsys.readouterr().out
-    assert "[6/6] fapl-2" in said and "elapsed" in said
+    nm = len(METHODS)
+    assert f"[{nm}/{nm}] fapl-2" in said and "elapsed" in said
 
     results = json.loads((out / "results.json").read_text())
     runs = results["runs"]
@@ -65,6 +66,9 @@ def test_tiny_experiment_end_to_end_resumes_and_skips(tmp_path, capsys):
         if r["method"] != "orca":
             assert r["learning_curve"], name
     assert runs["sarl-2"]["config"]["query_env"] is False  # the honest look-ahead
+    mp = runs["rgl-mp-2"]["config"]  # RGL's model-predictive variant, its paper's best
+    assert (mp["model"], mp["planning_depth"], mp["planning_width"]) == ("rgl-mp", 2, 2)
+    assert runs["rgl-2"]["config"]["planning_depth"] == 1
 
     # report.md: both tables, every number from results.json
     md = (out / "report.md").read_text()
@@ -111,7 +115,7 @@ def test_tiny_experiment_end_to_end_resumes_and_skips(tmp_path, capsys):
     capsys.readouterr()
     assert main(argv) == 0
     said = capsys.readouterr().out
-    assert said.count("finished earlier, skipped") == 6
+    assert said.count("finished earlier, skipped") == len(METHODS)
     assert [p.stat().st_mtime_ns for p in finals] == mtimes
 
     # an interrupted FAPL run resumes from its checkpoint, an unfinished baseline starts
@@ -121,7 +125,7 @@ def test_tiny_experiment_end_to_end_resumes_and_skips(tmp_path, capsys):
         (out / "runs" / name / marker).unlink()
     assert main(argv) == 0
     said = capsys.readouterr().out
-    assert said.count("finished earlier, skipped") == 4
+    assert said.count("finished earlier, skipped") == len(METHODS) - 2
     assert "fapl-2: resuming from its checkpoint" in said
     assert "sarl-2: an unfinished training run: starting it again from scratch" in said
     again = json.loads((out / "results.json").read_text())["runs"]
@@ -155,7 +159,7 @@ def test_shrunk_is_derived_from_the_configs():
     assert shrunk(BUDGETS["full"]) == []
     rows = {r["what"]: r for r in shrunk(BUDGETS["small"])}
     assert rows["test_episodes"] == {"what": "test_episodes", "full": 500, "budget": 100}
-    assert rows["CADRL/SARL/RGL rl_episodes"]["full"] == 10000
+    assert rows["CADRL/SARL/RGL/RGL-MP rl_episodes"]["full"] == 10000
     assert rows["FAPL labels"]["full"] == 1500 and rows["APL labels"]["full"] == 1500
     assert "FAPL demos" in rows and "APL episodes" in rows
 

@@ -13,7 +13,9 @@ for each look-ahead state uses the current observation as "previous", exactly as
 next step would.
 
 Checkpoints (:func:`save` / :func:`load`): one ``torch.save`` dict with ``kind`` =
-"fapl-baseline", the network name, ``gamma`` and the state dict.
+"fapl-baseline", the network name, ``gamma`` and the state dict; a model-predictive one
+(``rgl-mp``) also its state predictor's state dict and its ``planning`` (depth, width),
+loaded as a :class:`trainer.baselines.planning.PlanningPolicy`.
 """
 
 from __future__ import annotations
@@ -137,6 +139,8 @@ def save(
     gamma: float,
     extra: dict | None = None,
     query_env: bool = True,
+    predictor: torch.nn.Module | None = None,
+    planning: tuple[int, int] = (1, 1),
 ) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -148,6 +152,9 @@ def save(
         "state_dict": net.state_dict(),
         "extra": extra or {},
     }
+    if predictor is not None:
+        payload["predictor_state_dict"] = predictor.state_dict()
+        payload["planning"] = [int(planning[0]), int(planning[1])]
     tmp = p.with_name(p.name + ".part")
     torch.save(payload, tmp)
     tmp.replace(p)
@@ -170,7 +177,21 @@ def load(
     query_env: bool | None = None,
 ) -> ValuePolicy:
     """The greedy :class:`ValuePolicy` of a saved baseline, for scenario config ``cfg``
-    (``query_env``: None = as it was trained)."""
+    (``query_env``: None = as it was trained); a model-predictive one's
+    :class:`~trainer.baselines.planning.PlanningPolicy` (its depth and width as trained)."""
     _, net, saved = load_network(path)
+    if "predictor_state_dict" in saved:
+        from trainer.baselines.networks import StatePredictor
+        from trainer.baselines.planning import PlanningPolicy
+
+        if query_env:
+            raise ValueError(f"{path}: a model-predictive baseline has no query_env mode")
+        predictor = StatePredictor()
+        predictor.load_state_dict(saved["predictor_state_dict"])
+        predictor.eval()
+        depth, width = saved["planning"]
+        return PlanningPolicy(
+            net, predictor, cfg, depth=depth, width=width, gamma=saved["gamma"], seed=seed
+        )
     q = saved.get("query_env", True) if query_env is None else query_env
     return ValuePolicy(net, cfg, gamma=saved["gamma"], seed=seed, query_env=q)

@@ -1,4 +1,4 @@
-"""``fapl baseline``: train CADRL, SARL or RGL; and the checkpoint loader of ``fapl eval``.
+"""``fapl baseline``: train CADRL, SARL, RGL or RGL's model-predictive variant; and the checkpoint loader of ``fapl eval``.
 
 Heavy imports (torch) happen in the handlers, so ``fapl --help`` stays fast.
 """
@@ -26,21 +26,25 @@ _FIELDS = (
     ("target_update_interval", int, "episodes between target-network copies (50)"),
     ("num_envs", int, "worlds sampled side by side (4)"),
     ("gamma", float, "discount per second at v_pref (0.9)"),
+    ("planning_depth", int, "rgl-mp: tree-search depth d (2, the RGL paper's best)"),
+    ("planning_width", int, "rgl-mp: tree-search width w (2, the RGL paper's best)"),
 )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "baseline",
-        help="train a CADRL, SARL or RGL baseline (CrowdNav's IL + RL) into DIR/<model>.pt",
+        help="train a CADRL, SARL, RGL or RGL-MP baseline (CrowdNav's IL + RL) into DIR/<model>.pt",
         description=(
             "Imitation learning on ORCA demonstrations, then epsilon-greedy RL with a "
             "target network and replay, over CrowdNav's 81 holonomic actions with the "
-            "paper's reward and 90 deg field of view (trainer.baselines.train). Evaluate "
-            "the result with: fapl eval --policy DIR/<model>.pt"
+            "paper's reward and 90 deg field of view (trainer.baselines.train). rgl-mp: "
+            "RGL's model-predictive variant, a learned state predictor and a d-step, "
+            "w-wide tree search (trainer.baselines.planning). Evaluate the result with: "
+            "fapl eval --policy DIR/<model>.pt"
         ),
     )
-    p.add_argument("model", choices=("cadrl", "sarl", "rgl"))
+    p.add_argument("model", choices=("cadrl", "sarl", "rgl", "rgl-mp"))
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
     add_preset_argument(p)
     for name, typ, text in _FIELDS:
@@ -54,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulator, those outside the field of view too (CrowdNav's query_env; privileged "
         "under partial observation); --no-query-env: the robot's own constant-velocity "
         "prediction of the humans it tracks (default: --no-query-env with --preset fapl, "
-        "--query-env with --preset crowdnav)",
+        "--query-env with --preset crowdnav; rgl-mp: its own predictor only)",
     )
     p.add_argument("--torch-threads", type=int, default=1, help="torch threads (1)")
     p.set_defaults(handler=_train)

@@ -288,37 +288,66 @@ class Lookahead:
         r = state.robot
         if actions is None:
             actions = action_space(r.v_pref)
-        actions = np.ascontiguousarray(actions, dtype=np.float64)
-        nb, nk = actions.shape[:2]
         n = len(state.humans)
         h = state.humans
         if humans is None:
             new_pos, new_vel, new_head = self.humans_next(state)
             now_pos, now_vel, radius = h.position, h.velocity, h.radius
-            present = np.ones((nb, n), dtype=np.bool_)
+            present = np.ones((r.position.shape[0], n), dtype=np.bool_)
         else:
             now_pos, now_vel, radius = humans.position, humans.velocity, humans.radius
             new_pos = now_pos + now_vel * self.cfg.time_step
             new_vel, new_head, present = now_vel, humans.heading, humans.present
+        return self._evaluate(
+            actions,
+            (r.position, r.goal, r.radius, r.v_pref, r.v_min, state.time),
+            (now_pos, now_vel, radius, new_pos, new_vel, new_head, present),
+        )
+
+    def predicted(
+        self,
+        actions: np.ndarray,
+        robot: tuple[np.ndarray, ...],
+        humans: Prediction,
+    ) -> LookaheadResult:
+        """The look-ahead on the robot's own :class:`Prediction` alone, from any robot
+        state: ``robot`` = (position (B, 2), goal (B, 2), radius, v_pref, v_min, time (B,))
+        (what the planner of :mod:`trainer.baselines.planning` needs at its tree's inner
+        nodes, which no :class:`FullState` describes)."""
+        now_pos, now_vel = humans.position, humans.velocity
+        new_pos = now_pos + now_vel * self.cfg.time_step
+        return self._evaluate(
+            actions,
+            robot,
+            (now_pos, now_vel, humans.radius, new_pos, now_vel, humans.heading, humans.present),
+        )
+
+    def _evaluate(self, actions, robot, humans) -> LookaheadResult:
+        actions = np.ascontiguousarray(actions, dtype=np.float64)
+        nb, nk = actions.shape[:2]
+        r_pos, r_goal, r_rad, r_vmax, r_vmin, t = robot
+        now_pos, now_vel, radius, new_pos, new_vel, new_head, present = humans
+        n = np.shape(present)[1]
         reward = np.zeros((nb, nk))
         outcome = np.zeros((nb, nk), dtype=np.int8)
         obs_r = np.zeros((nb, nk, 10), dtype=np.float32)
         obs_h = np.zeros((nb, nk, n, 4), dtype=np.float32)
         mask = np.zeros((nb, nk, n), dtype=np.int8)
+        f64 = np.float64
         _robot_step(
             actions,
-            r.position,
-            r.goal,
-            r.radius,
-            r.v_pref,
-            r.v_min,
-            np.asarray(state.time, dtype=np.float64),
-            np.ascontiguousarray(now_pos, dtype=np.float64),
-            np.ascontiguousarray(now_vel, dtype=np.float64),
-            np.ascontiguousarray(radius, dtype=np.float64),
-            np.ascontiguousarray(new_pos, dtype=np.float64),
-            np.ascontiguousarray(new_vel, dtype=np.float64),
-            np.ascontiguousarray(new_head, dtype=np.float64),
+            np.ascontiguousarray(r_pos, dtype=f64),
+            np.ascontiguousarray(r_goal, dtype=f64),
+            np.ascontiguousarray(r_rad, dtype=f64),
+            np.ascontiguousarray(r_vmax, dtype=f64),
+            np.ascontiguousarray(r_vmin, dtype=f64),
+            np.ascontiguousarray(np.broadcast_to(np.asarray(t, dtype=f64), (nb,))),
+            np.ascontiguousarray(now_pos, dtype=f64),
+            np.ascontiguousarray(now_vel, dtype=f64),
+            np.ascontiguousarray(radius, dtype=f64),
+            np.ascontiguousarray(new_pos, dtype=f64),
+            np.ascontiguousarray(new_vel, dtype=f64),
+            np.ascontiguousarray(new_head, dtype=f64),
             np.ascontiguousarray(present, dtype=np.bool_),
             self._prm,
             self.crowdnav,

@@ -28,6 +28,12 @@ da = centre distance to the robot). Architectures as the original code builds th
   over the nodes (masked humans excluded as neighbours), two graph layers
   ``H_{l+1} = relu(A H_l W_l) + H_l`` (skip connections), value head on the robot node
   32 -> 100 -> 100 -> 1.
+- :class:`StatePredictor` (RGL's ``state_predictor.py``, the model-predictive variant
+  ``rgl-mp``): its own relational graph (RGL's ``share_graph_model = False``) and a
+  motion head 32 -> 64 -> 2 on each human node predicting the human's next velocity
+  estimate, in the rotated frame, as a residual on the current estimate; the next
+  position follows as ``p + dt * v_next`` (the tracker's velocity is the displacement
+  over dt, so a separate position output would only be able to disagree with it).
 """
 
 from __future__ import annotations
@@ -37,7 +43,19 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["ROBOT_STATE", "HUMAN_STATE", "rotate", "CADRL", "SARL", "RGL", "NETWORKS", "make"]
+__all__ = [
+    "ROBOT_STATE",
+    "HUMAN_STATE",
+    "rotate",
+    "CADRL",
+    "SARL",
+    "RGL",
+    "StatePredictor",
+    "NETWORKS",
+    "MODELS",
+    "PLANNING",
+    "make",
+]
 
 ROBOT_STATE = 9
 HUMAN_STATE = 5
@@ -138,8 +156,9 @@ class SARL(nn.Module):
         return self.mlp3(torch.cat([self_state, pooled], -1)).squeeze(-1)
 
 
-class RGL(nn.Module):
-    name = "rgl"
+class RelationalGraph(nn.Module):
+    """RGL's graph model: node embeddings, embedded-Gaussian similarity, two graph layers
+    with skip connections; :meth:`embed` gives every node's final feature."""
 
     def __init__(self, x_dim: int = 32, num_layer: int = 2) -> None:
         super().__init__()
@@ -149,12 +168,11 @@ class RGL(nn.Module):
         self.w = nn.ParameterList(
             [nn.Parameter(torch.randn(x_dim, x_dim) / math.sqrt(x_dim)) for _ in range(num_layer)]
         )
-        self.value = mlp([x_dim, 100, 100, 1])
 
-    def forward(
-        self, robot: torch.Tensor, humans: torch.Tensor, mask: torch.Tensor
+    def embed(
+        self, self_state: torch.Tensor, human_state: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        self_state, human_state = rotate(robot, humans)
+        """(B, 1 + N, x_dim): the robot node first, then the humans (rotated states in)."""
         b = mask.shape[0]
         x = torch.cat([self.w_r(self_state)[:, None], self.w_h(human_state[..., :5])], 1)
         nodes = torch.cat([torch.ones(b, 1, dtype=torch.bool), mask], 1)  # robot always
@@ -164,13 +182,55 @@ class RGL(nn.Module):
         h = x
         for w in self.w:
             h = torch.relu(a @ h @ w) + h
-        return self.value(h[:, 0]).squeeze(-1)
+        return h
+
+
+class RGL(RelationalGraph):
+    name = "rgl"
+
+    def __init__(self, x_dim: int = 32, num_layer: int = 2) -> None:
+        super().__init__(x_dim, num_layer)
+        self.value = mlp([x_dim, 100, 100, 1])
+
+    def forward(
+        self, robot: torch.Tensor, humans: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        self_state, human_state = rotate(robot, humans)
+        return self.value(self.embed(self_state, human_state, mask)[:, 0]).squeeze(-1)
+
+
+class StatePredictor(RelationalGraph):
+    """Each human's next velocity estimate (B, N, 2), world frame, from the observed state
+    (module docstring); zero for the humans not in ``mask``."""
+
+    name = "state-predictor"
+
+    def __init__(self, x_dim: int = 32, num_layer: int = 2) -> None:
+        super().__init__(x_dim, num_layer)
+        self.motion = mlp([x_dim, 64, 2])
+
+    def forward(
+        self, robot: torch.Tensor, humans: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        self_state, human_state = rotate(robot, humans)
+        h = self.embed(self_state, human_state, mask)[:, 1:]
+        v = human_state[..., 2:4] + self.motion(h)  # rotated frame
+        rot = torch.atan2(robot[:, 6] - robot[:, 1], robot[:, 5] - robot[:, 0])
+        c, s = torch.cos(rot)[:, None], torch.sin(rot)[:, None]
+        world = torch.stack([v[..., 0] * c - v[..., 1] * s, v[..., 0] * s + v[..., 1] * c], -1)
+        return world * mask[..., None].to(world.dtype)
 
 
 NETWORKS = {"cadrl": CADRL, "sarl": SARL, "rgl": RGL}
+#: The model-predictive models: name -> their value network's name (and a StatePredictor).
+PLANNING = {"rgl-mp": "rgl"}
+#: Every baseline model ``fapl baseline`` trains.
+MODELS = (*NETWORKS, *PLANNING)
 
 
 def make(name: str) -> nn.Module:
+    """The value network of baseline ``name`` (RGL's for ``rgl-mp``)."""
+    name = PLANNING.get(name, name)
     if name not in NETWORKS:
-        raise ValueError(f"unknown baseline {name!r}; known: {sorted(NETWORKS)}")
+        raise ValueError(f"unknown baseline {name!r}; known: {sorted(MODELS)}")
     return NETWORKS[name]()

@@ -19,6 +19,14 @@
    CrowdNav's does); the target network is copied from the model every
    ``target_update_interval`` episodes.
 
+RGL's model-predictive variant (``model = "rgl-mp"``, :mod:`trainer.baselines.planning`)
+trains as RGL's ``MPRLTrainer`` does: beside the value network, its state predictor (own
+graph, RGL's ``share_graph_model = False``) is fitted on every batch of the same memory
+(IL and RL) with its own optimizer (the value network's SGD settings), MSE between the
+predicted and the observed next velocity of each human observed at both t and t + 1 (the
+tracker's estimate at t + 1, so the next position too); the RL episodes act by the tree
+search of ``planning_depth`` / ``planning_width``.
+
 Sampling runs ``num_envs`` worlds side by side (CrowdNav: one); episodes are counted as
 they end, in world order, so the counts match CrowdNav's one-episode-at-a-time loop.
 Everything is seeded by ``seed``: the same config gives the same network bit for bit.
@@ -39,8 +47,9 @@ import torch
 from envsim.policies import OrcaRobotPolicy
 from envsim.vector import CrowdVectorEnv
 from trainer.baselines.agent import ValuePolicy, save
-from trainer.baselines.networks import NETWORKS, make
+from trainer.baselines.networks import MODELS, PLANNING, StatePredictor, make
 from trainer.baselines.observe import human_state, robot_state
+from trainer.baselines.planning import PlanningPolicy
 
 __all__ = [
     "BaselineConfig",
@@ -48,6 +57,7 @@ __all__ = [
     "collect_il",
     "il_train",
     "value_error",
+    "predictor_error",
     "train_baseline",
     "learning_curve",
 ]
@@ -76,6 +86,10 @@ class BaselineConfig:
     epsilon_decay: int = 4000
     target_update_interval: int = 50
     num_envs: int = 4
+    planning_depth: int | None = None
+    """rgl-mp's tree-search depth d (None: 2, the RGL paper's best); the others: 1 only."""
+    planning_width: int | None = None
+    """rgl-mp's tree-search width w (None: 2, the RGL paper's best); the others: 1 only."""
     query_env: bool | None = None
     """True: look ahead by querying the simulator for every human's true next state, those
     outside the field of view included (CrowdNav's query_env; privileged under partial
@@ -84,12 +98,25 @@ class BaselineConfig:
     view, the paper's setting), True for ``crowdnav`` (360 deg: what CrowdNav does)."""
 
     def __post_init__(self) -> None:
+        planning = self.model in PLANNING
         if self.query_env is None:
-            object.__setattr__(self, "query_env", self.preset == "crowdnav")
+            object.__setattr__(self, "query_env", self.preset == "crowdnav" and not planning)
+        if planning and self.query_env is True:
+            raise ValueError(f"{self.model} looks ahead by its own state predictor: no query_env")
+        for name in ("planning_depth", "planning_width"):
+            v = getattr(self, name)
+            if v is None:
+                object.__setattr__(self, name, 2 if planning else 1)
+            elif isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"BaselineConfig.{name} must be an int >= 1, got {v!r}")
+            elif not planning and v != 1:
+                raise ValueError(f"BaselineConfig.{name}: only {sorted(PLANNING)} plan, {v}")
+        if self.planning_width > 81:
+            raise ValueError("BaselineConfig.planning_width must be <= 81 (the actions)")
         if not isinstance(self.query_env, bool):
             raise ValueError(f"BaselineConfig.query_env must be a bool, got {self.query_env!r}")
-        if self.model not in NETWORKS:
-            raise ValueError(f"model must be one of {sorted(NETWORKS)}, got {self.model!r}")
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {sorted(MODELS)}, got {self.model!r}")
         for f in fields(self):
             v = getattr(self, f.name)
             if f.type == "bool" and not isinstance(v, bool):
@@ -112,7 +139,9 @@ class BaselineConfig:
 
 
 class Memory:
-    """CrowdNav's ReplayMemory of (observed state, value target), a ring of ``capacity``."""
+    """CrowdNav's ReplayMemory of (observed state, value target), a ring of ``capacity``;
+    with each state the observed next velocity of its humans (``next_velocity`` (N, 2),
+    ``next_mask`` (N,): observed at t and t + 1), the state predictor's target."""
 
     def __init__(self, capacity: int, humans: int) -> None:
         self.capacity = capacity
@@ -120,10 +149,12 @@ class Memory:
         self.humans = np.zeros((capacity, humans, 5), dtype=np.float32)
         self.mask = np.zeros((capacity, humans), dtype=np.bool_)
         self.value = np.zeros(capacity, dtype=np.float32)
+        self.next_velocity = np.zeros((capacity, humans, 2), dtype=np.float32)
+        self.next_mask = np.zeros((capacity, humans), dtype=np.bool_)
         self.size = 0
         self._next = 0
 
-    def push(self, robot, humans, mask, value) -> None:
+    def push(self, robot, humans, mask, value, next_velocity=None, next_mask=None) -> None:
         for i in range(len(value)):
             j = self._next
             self.robot[j], self.humans[j], self.mask[j], self.value[j] = (
@@ -132,6 +163,10 @@ class Memory:
                 mask[i],
                 value[i],
             )
+            if next_velocity is None:
+                self.next_mask[j] = False
+            else:
+                self.next_velocity[j], self.next_mask[j] = next_velocity[i], next_mask[i]
             self._next = (j + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
 
@@ -142,6 +177,21 @@ class Memory:
             torch.from_numpy(self.mask[idx]),
             torch.from_numpy(self.value[idx]),
         )
+
+    def transitions(self, idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The predictor's targets of rows ``idx``: next velocity (n, N, 2), mask (n, N)."""
+        return torch.from_numpy(self.next_velocity[idx]), torch.from_numpy(self.next_mask[idx])
+
+
+def transitions(humans: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One episode's observed states (T, N, 5), (T, N) -> each step's predictor targets:
+    the next step's velocity estimate (T, N, 2) where the human is observed at both steps
+    (the tracker's estimate is then the true displacement over dt), mask (T, N)."""
+    nxt = np.zeros((*mask.shape, 2), dtype=np.float32)
+    nmask = np.zeros(mask.shape, dtype=np.bool_)
+    nxt[:-1] = humans[1:, :, 2:4]
+    nmask[:-1] = mask[:-1] & mask[1:]
+    return nxt, nmask
 
 
 def _discount(cfg_env) -> float:
@@ -162,8 +212,9 @@ def collect_il(
 ) -> dict[str, np.ndarray]:
     """ORCA-robot demonstrations as observed states with their discounted returns.
 
-    Returns ``{"robot", "humans", "mask", "value", "episode"}`` arrays (one row per step)
-    of the episodes ending in success or collision (all, with ``keep_timeouts``).
+    Returns ``{"robot", "humans", "mask", "value", "episode", "next_velocity",
+    "next_mask"}`` arrays (one row per step; the last two: :func:`transitions`) of the
+    episodes ending in success or collision (all, with ``keep_timeouts``).
     """
     seed = cfg.seed if seed is None else seed
     b = max(1, min(cfg.num_envs, episodes))
@@ -212,14 +263,25 @@ def collect_il(
             "mask": np.zeros((0, n), bool),
             "value": np.zeros(0, np.float32),
             "episode": np.zeros(0, np.int64),
+            "next_velocity": np.zeros((0, n, 2), np.float32),
+            "next_mask": np.zeros((0, n), bool),
         }
-    return {
+    data = {
         "robot": np.stack(rows["robot"]).astype(np.float32),
         "humans": np.stack(rows["humans"]).astype(np.float32),
         "mask": np.stack(rows["mask"]),
         "value": np.asarray(rows["value"], dtype=np.float32),
         "episode": np.asarray(rows["episode"], dtype=np.int64),
     }
+    nxt, nmask = [], []
+    for ep in np.unique(data["episode"]):  # rows of an episode are consecutive steps
+        sel = data["episode"] == ep
+        v, m = transitions(data["humans"][sel], data["mask"][sel])
+        nxt.append(v)
+        nmask.append(m)
+    data["next_velocity"] = np.concatenate(nxt)
+    data["next_mask"] = np.concatenate(nmask)
+    return data
 
 
 def value_error(net: torch.nn.Module, data: dict[str, np.ndarray]) -> float:
@@ -234,36 +296,91 @@ def value_error(net: torch.nn.Module, data: dict[str, np.ndarray]) -> float:
     return float(torch.mean((v - torch.from_numpy(data["value"])) ** 2))
 
 
-def _optimize(net, memory: Memory, optimizer, batches: int, batch_size: int, rng) -> float:
+def _predictor_loss(predictor, r, h, m, target, tmask) -> torch.Tensor | None:
+    """MSE of the predicted next velocities over the humans observed at t and t + 1."""
+    count = tmask.sum()
+    if count == 0:
+        return None
+    err = ((predictor(r, h, m) - target) ** 2).sum(-1)
+    return (err * tmask.to(err.dtype)).sum() / (2 * count)
+
+
+def predictor_error(predictor: torch.nn.Module | None, data: dict[str, np.ndarray]) -> float:
+    """Mean squared error of the next-velocity prediction on ``data`` (:func:`collect_il`'s
+    arrays) over the humans observed at t and t + 1; ``None`` as the predictor: constant
+    velocity (the one-step look-ahead's prediction)."""
+    r, h, m = (torch.from_numpy(data[k]) for k in ("robot", "humans", "mask"))
+    target, tmask = torch.from_numpy(data["next_velocity"]), torch.from_numpy(data["next_mask"])
+    if predictor is None:
+        err = ((h[..., 2:4] - target) ** 2).sum(-1)
+        return float((err * tmask).sum() / (2 * tmask.sum()))
+    predictor.eval()
+    with torch.no_grad():
+        return float(_predictor_loss(predictor, r, h, m, target, tmask))
+
+
+def _step(net, predictor, memory: Memory, idx, opt, popt) -> tuple[float, float]:
+    """One SGD step of the value network and (if any) of the state predictor on rows idx."""
+    r, h, m, v = memory.batch(idx)
+    loss = torch.mean((net(r, h, m) - v) ** 2)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    ploss = math.nan
+    if predictor is not None:
+        pl = _predictor_loss(predictor, r, h, m, *memory.transitions(idx))
+        if pl is not None:
+            popt.zero_grad()
+            pl.backward()
+            popt.step()
+            ploss = pl.item()
+    return loss.item(), ploss
+
+
+def _mean(xs: list[float]) -> float:
+    xs = [x for x in xs if not math.isnan(x)]
+    return float(np.mean(xs)) if xs else math.nan
+
+
+def _optimize(
+    net, memory: Memory, optimizer, batches: int, batch_size: int, rng, predictor=None, popt=None
+) -> float:
     net.train()
+    if predictor is not None:
+        predictor.train()
     losses = []
     for _ in range(batches):
         idx = rng.integers(0, memory.size, min(batch_size, memory.size))
-        r, h, m, v = memory.batch(idx)
-        loss = torch.mean((net(r, h, m) - v) ** 2)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
+        losses.append(_step(net, predictor, memory, idx, optimizer, popt)[0])
     return float(np.mean(losses)) if losses else math.nan
 
 
-def il_train(net, memory: Memory, cfg: BaselineConfig, rng) -> list[float]:
-    """``il_epochs`` passes over the memory (shuffled batches), SGD with momentum 0.9."""
-    opt = torch.optim.SGD(net.parameters(), lr=cfg.il_lr, momentum=0.9)
+def _sgd(module: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
+    return torch.optim.SGD(module.parameters(), lr=lr, momentum=0.9)
+
+
+def il_train(
+    net, memory: Memory, cfg: BaselineConfig, rng, predictor=None, predictor_losses=None
+) -> list[float]:
+    """``il_epochs`` passes over the memory (shuffled batches), SGD with momentum 0.9; the
+    state predictor (if any) on the same batches, its epoch losses appended to
+    ``predictor_losses``."""
+    opt = _sgd(net, cfg.il_lr)
+    popt = None if predictor is None else _sgd(predictor, cfg.il_lr)
     losses = []
     for _ in range(cfg.il_epochs):
         perm = rng.permutation(memory.size)
         net.train()
-        epoch = []
+        if predictor is not None:
+            predictor.train()
+        epoch, pepoch = [], []
         for s in range(0, memory.size, cfg.batch_size):
-            r, h, m, v = memory.batch(perm[s : s + cfg.batch_size])
-            loss = torch.mean((net(r, h, m) - v) ** 2)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            epoch.append(loss.item())
+            loss, ploss = _step(net, predictor, memory, perm[s : s + cfg.batch_size], opt, popt)
+            epoch.append(loss)
+            pepoch.append(ploss)
         losses.append(float(np.mean(epoch)) if epoch else math.nan)
+        if predictor_losses is not None:
+            predictor_losses.append(_mean(pepoch))
     return losses
 
 
@@ -278,14 +395,27 @@ def train_baseline(
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 1])
     net = make(cfg.model)
+    predictor = StatePredictor() if cfg.model in PLANNING else None
     memory = Memory(cfg.capacity, cfg.humans)
     summary: dict[str, Any] = {"config": cfg.to_dict()}
+    plosses: list[float] = []
     if cfg.il_episodes:
         data = collect_il(cfg.il_episodes, cfg)
-        memory.push(data["robot"], data["humans"], data["mask"], data["value"])
+        memory.push(
+            data["robot"],
+            data["humans"],
+            data["mask"],
+            data["value"],
+            data["next_velocity"],
+            data["next_mask"],
+        )
         summary["il_samples"] = int(len(data["value"]))
-        summary["il_losses"] = il_train(net, memory, cfg, rng) if memory.size else []
-    episodes = _rl(net, memory, cfg, rng, log) if cfg.rl_episodes else []
+        summary["il_losses"] = (
+            il_train(net, memory, cfg, rng, predictor, plosses) if memory.size else []
+        )
+        if predictor is not None:
+            summary["il_predictor_losses"] = plosses
+    episodes = _rl(net, memory, cfg, rng, log, predictor) if cfg.rl_episodes else []
     summary["rl_outcomes"] = [e[0] for e in episodes]
     summary["rl_steps"] = [e[1] for e in episodes]
     summary["rl_discomfort_steps"] = [e[2] for e in episodes]
@@ -299,18 +429,34 @@ def train_baseline(
             cfg.gamma,
             {"config": cfg.to_dict()},
             query_env=cfg.query_env,
+            predictor=predictor,
+            planning=(cfg.planning_depth, cfg.planning_width),
         )
     return net, summary
 
 
-def _rl(net, memory: Memory, cfg: BaselineConfig, rng, log) -> list[str]:
+def _rl(net, memory: Memory, cfg: BaselineConfig, rng, log, predictor=None) -> list[str]:
     b = cfg.num_envs
     venv = CrowdVectorEnv(b, preset=cfg.preset, humans=cfg.humans, seed=cfg.seed + 10_000)
     env_cfg = venv.config
     gbar = cfg.gamma ** (env_cfg.time_step * env_cfg.robot_v_max)
     target = copy.deepcopy(net)
-    policy = ValuePolicy(net, env_cfg, gamma=cfg.gamma, seed=cfg.seed + 1, query_env=cfg.query_env)
-    opt = torch.optim.SGD(net.parameters(), lr=cfg.rl_lr, momentum=0.9)
+    if predictor is None:
+        policy = ValuePolicy(
+            net, env_cfg, gamma=cfg.gamma, seed=cfg.seed + 1, query_env=cfg.query_env
+        )
+    else:
+        policy = PlanningPolicy(
+            net,
+            predictor,
+            env_cfg,
+            depth=cfg.planning_depth,
+            width=cfg.planning_width,
+            gamma=cfg.gamma,
+            seed=cfg.seed + 1,
+        )
+    opt = _sgd(net, cfg.rl_lr)
+    popt = None if predictor is None else _sgd(predictor, cfg.rl_lr)
     traj: list[list] = [[] for _ in range(b)]
     outcomes: list[str] = []
     episodes: list[tuple[str, int, int]] = []
@@ -358,9 +504,11 @@ def _rl(net, memory: Memory, cfg: BaselineConfig, rng, log) -> list[str]:
                         ).numpy()
                     values = rewards.copy()
                     values[:-1] += gbar * nxt
-                    memory.push(r, h, m, values)
+                    memory.push(r, h, m, values, *transitions(h, m))
                 if memory.size:
-                    _optimize(net, memory, opt, cfg.train_batches, cfg.batch_size, rng)
+                    _optimize(
+                        net, memory, opt, cfg.train_batches, cfg.batch_size, rng, predictor, popt
+                    )
                 ep = len(outcomes)
                 if ep % cfg.target_update_interval == 0:
                     target.load_state_dict(net.state_dict())

@@ -1,7 +1,7 @@
 """The experiment's budgets: how many episodes, labels and test cases each run gets.
 
 A budget is a set of overrides on top of each method's own config
-(:class:`trainer.baselines.train.BaselineConfig` for CADRL / SARL / RGL,
+(:class:`trainer.baselines.train.BaselineConfig` for CADRL / SARL / RGL / RGL-MP,
 :class:`trainer.config.TrainConfig` for APL / FAPL), plus the protocol's counts.
 
 - ``full``: the paper's counts. Baselines as CrowdNav trains them (3,000 IL + 10,000 RL
@@ -51,7 +51,8 @@ class Budget:
     curve_window: int
     """Episodes per point of the learning curves (the paper's Fig. 4: 500)."""
     baseline: Mapping[str, Any] = field(default_factory=dict)
-    """BaselineConfig overrides for CADRL, SARL and RGL."""
+    """BaselineConfig overrides for CADRL, SARL, RGL and RGL-MP (the same counts; RGL-MP
+    plans at its own default depth and width, 2 and 2)."""
     apl: Mapping[str, Any] = field(default_factory=dict)
     """TrainConfig overrides for APL."""
     fapl: Mapping[str, Any] = field(default_factory=dict)
@@ -273,7 +274,7 @@ def shrunk(budget: Budget, humans: int = 5, seed: int = 0) -> list[dict[str, Any
             {"what": "humans (default)", "full": list(FULL.humans), "budget": list(budget.humans)}
         )
     rows += config_changes(
-        "CADRL/SARL/RGL",
+        "CADRL/SARL/RGL/RGL-MP",
         baseline_config(FULL, "sarl", humans, seed).to_dict(),
         baseline_config(budget, "sarl", humans, seed).to_dict(),
     )

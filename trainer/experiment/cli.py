@@ -50,9 +50,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
     q = sub.add_parser(
         "paper",
-        help="train CADRL, SARL, RGL, APL, FAPL; evaluate them and ORCA; write DIR/report.md",
+        help="train CADRL, SARL, RGL, RGL-MP, APL, FAPL; evaluate them and ORCA; write "
+        "DIR/report.md",
         description=(
-            "Train CADRL, SARL and RGL (CrowdNav's IL + RL, honest look-ahead) and APL and "
+            "Train CADRL, SARL, RGL and RGL's model-predictive variant (d=2, w=2) (CrowdNav's "
+            "IL + RL, honest look-ahead) and APL and "
             "FAPL (synthetic rater) per crowd size, evaluate them and ORCA on the same unseen "
             "test cases, and write DIR/report.md (the paper's Table 1 and Fig. 5 beside its "
             "own numbers, learning curves, CPU, seeds, wall times), DIR/results.json and PNG "

@@ -1,5 +1,6 @@
-"""The paper's experiment: train CADRL, SARL, RGL, APL and FAPL per crowd size, evaluate them
-and ORCA on the same unseen test cases, then write the report (:mod:`.report`).
+"""The paper's experiment: train CADRL, SARL, RGL, RGL's model-predictive variant (d = 2,
+w = 2), APL and FAPL per crowd size, evaluate them and ORCA on the same unseen test cases,
+then write the report (:mod:`.report`).
 
 Layout of ``OUT``::
 
@@ -56,9 +57,10 @@ __all__ = [
 ]
 
 #: The methods in table order.
-METHODS = ("orca", "cadrl", "sarl", "rgl", "apl", "fapl")
-BASELINES = ("cadrl", "sarl", "rgl")
+METHODS = ("orca", "cadrl", "sarl", "rgl", "rgl-mp", "apl", "fapl")
+BASELINES = ("cadrl", "sarl", "rgl", "rgl-mp")
 LABELS = {"orca": "ORCA", "cadrl": "CADRL", "sarl": "SARL", "rgl": "RGL", "apl": "APL"}
+LABELS["rgl-mp"] = "RGL (d=2, w=2)"
 LABELS["fapl"] = "FAPL"
 
 

@@ -5,6 +5,11 @@ From Wang, Wang, Min (IROS 2022), ``reference/fapl-paper.tex``:
 - **Table 1** ("Outcome: time (second) and discomfort frequency (DisFq.)", label
   ``tab:table1``): navigation time in seconds and discomfort frequency per method at 5, 10
   and 15 humans. ORCA is not in it ("due to its extremely high collision rate").
+- **Which RGL**: the paper does not say whether its RGL row is RGL's value network with a
+  one-step look-ahead or its model-predictive variant, nor any planning depth or width
+  (its Sec. on Fig. 5 calls RGL "a model-based RL built based upon global robot FoV and
+  precise perception of human velocity"); the numbers stay beside our ``rgl`` row, and
+  ``rgl-mp`` (d = 2, w = 2) has none.
 - **Fig. 5** (success / collision / time-out rates per setting) is an image; the .tex holds
   no numbers for it, so the report has none to print beside ours.
 """

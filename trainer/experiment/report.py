@@ -31,9 +31,15 @@ _COLORS = {
     "cadrl": "#2ca02c",
     "sarl": "#ff7f0e",
     "rgl": "#1f77b4",
+    "rgl-mp": "#17becf",
     "apl": "#d62728",
     "fapl": "#9467bd",
 }
+
+
+#: Either RGL row (the value network alone, or with its model-predictive search) stands
+#: for the paper's RGL in the shape checks.
+_RGL = ("rgl", "rgl-mp")
 
 
 def fmt(value: float | None, digits: int) -> str:
@@ -99,7 +105,7 @@ def _shape(runs: dict[str, dict], humans: tuple[int, ...]) -> list[str]:
             f"{'holds' if lowest == 'fapl' else 'differs'}; fastest "
             f"**{LABELS[fastest] if fastest else 'none (no successes)'}** and most intrusive "
             f"**{LABELS[most]}** (paper: RGL both) — "
-            f"{'holds' if fastest == 'rgl' and most == 'rgl' else 'differs'}; SARL's discomfort "
+            f"{'holds' if fastest in _RGL and most in _RGL else 'differs'}; SARL's discomfort "
             f"between RGL's and FAPL's — {'holds' if between else 'differs'}."
         )
     return lines
