@@ -160,7 +160,14 @@ def test_shrunk_is_derived_from_the_configs():
     rows = {r["what"]: r for r in shrunk(BUDGETS["small"])}
     assert rows["test_episodes"] == {"what": "test_episodes", "full": 500, "budget": 100}
     assert rows["CADRL/SARL/RGL/RGL-MP rl_episodes"]["full"] == 10000
-    assert rows["FAPL labels"]["full"] == 1500 and rows["APL labels"]["full"] == 1500
+    # small keeps the paper's 1,500 labels (in fewer, larger rounds)
+    assert "FAPL labels" not in rows and "APL labels" not in rows
+    assert rows["FAPL labels_per_round"] == {
+        "what": "FAPL labels_per_round",
+        "full": 50,
+        "budget": 250,
+    }
+    assert rows["APL sac.hidden_sizes"]["budget"] == [64, 64] and "APL sac.tau" not in rows
     assert "FAPL demos" in rows and "APL episodes" in rows
 
 

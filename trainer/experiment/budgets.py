@@ -114,21 +114,42 @@ FULL = Budget(
 )
 
 # Sized in docs/experiment.md ("the small budget"): measured speeds on the 2-core machine.
+# APL / FAPL keep the paper's 1,500 labels, asked in 6 rounds of 250 (bench/feedback.py's
+# part 2 at small: FAPL's policy only succeeds at all from about 1,000 labels on; with the
+# 150 labels of the first small report neither APL nor FAPL ever reached the goal).
 _SMALL_PREF = {
     **_PREFERENCE,
     **_QUIET,
-    "labels": 150,
-    "labels_per_round": 25,
-    "round_every": 1500,
+    "labels": 1500,
+    "labels_per_round": 250,
+    "round_every": 1200,
     "reward_hidden": 64,
-    "reward_epochs": 30,
+    "reward_epochs": 20,
     "updates_per_step": 0.25,
-    "learning_starts": 1000,
-    "eval_every": 100,
+    "eval_every": 25,
     "first_eval_at": 0,
     "eval_episodes": 50,
     "checkpoint_minutes": 2.0,
 }
+
+
+def _small_sac() -> Any:
+    """SAC at small: TrainConfig's SAC with 64-wide MLPs and a 32-wide encoder
+    (bench/feedback.py's part 2 at small)."""
+    import dataclasses
+
+    from trainer.config import TrainConfig
+
+    return dataclasses.replace(
+        TrainConfig().sac,
+        hidden_sizes=(64, 64),
+        encoder_human_hidden=32,
+        encoder_embed_dim=32,
+        encoder_attention_hidden=32,
+        encoder_robot_dim=32,
+    )
+
+
 SMALL = Budget(
     name="small",
     humans=(5, 10, 15),
@@ -143,13 +164,16 @@ SMALL = Budget(
         "target_update_interval": 25,
         "num_envs": 8,
     },
-    apl={**_SMALL_PREF, "episodes": 200},
+    # the first round at about 2,000 transitions for both (APL: learning_starts; FAPL: the
+    # end of its exploration), then one every 1,200: the sixth at about 8,000
+    apl={**_SMALL_PREF, "episodes": 110, "learning_starts": 2000},
     fapl={
         **_SMALL_PREF,
-        "demos": 20,
-        "exploration_episodes": 60,
-        "temporary_episodes": 20,
-        "episodes": 200,
+        "demos": 50,
+        "exploration_episodes": 16,
+        "temporary_episodes": 6,
+        "episodes": 126,
+        "learning_starts": 1000,
     },
 )
 
@@ -209,6 +233,8 @@ def _with_sac(budget: Budget, overrides: Mapping[str, Any]) -> dict[str, Any]:
     kw = dict(overrides)
     if budget.name == "tiny":
         kw["sac"] = _tiny_sac()
+    elif budget.name == "small":
+        kw["sac"] = _small_sac()
     return kw
 
 
