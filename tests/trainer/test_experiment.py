@@ -182,3 +182,24 @@ def test_the_honest_lookahead_is_the_fapl_presets_default(tmp_path):
         out = tmp_path / str(expect)
         assert main(["baseline", "cadrl", "--out", str(out), *small, *flags]) == 0
         assert torch.load(out / "cadrl.pt", weights_only=False)["query_env"] is expect
+
+
+def test_the_claims_say_when_a_low_discomfort_comes_from_not_navigating():
+    from trainer.experiment.report import _shape
+
+    def run(disc, success, timeout, time):
+        m = {"discomfort_frequency": disc, "success_rate": success, "timeout_rate": timeout}
+        return {"metrics": {**m, "mean_success_time": time, "episodes": 100}}
+
+    runs = {f"{m}-5": run(0.05, 0.5, 0.0, 20.0) for m in METHODS[1:]}
+    runs["rgl-5"] = run(0.09, 0.6, 0.0, 18.0)  # fastest and most intrusive, as the paper
+    runs["fapl-5"] = run(0.01, 0.7, 0.1, 21.0)
+    line, fastest = _shape(runs, (5,))
+    assert "lowest discomfort **FAPL** (paper: FAPL) — holds;" in line
+    assert "(paper: RGL both) — holds" in line and "did not learn" not in fastest
+    assert "RGL, 18.00 s) is over its 60 successful test cases" in fastest
+    runs["fapl-5"] = run(0.001, 0.0, 0.9, None)  # waits: no discomfort, no success
+    line, lazy, fastest = _shape(runs, (5,))
+    assert "holds, but only by not navigating" in line
+    assert "FAPL (time-out 90%, success 0%)" in lazy and "says nothing about comfort" in lazy
+    assert fastest.endswith("; FAPL has none")

@@ -89,25 +89,69 @@ def _fig5(runs: dict[str, dict], humans: tuple[int, ...]) -> list[str]:
     return lines
 
 
+#: A method that times out in at least this share of the test cases has not learnt to reach
+#: the goal: its low discomfort is that of a robot that keeps away (the paper's "lazy
+#: behaviors, e.g., waiting still for all pedestrians to pass").
+LAZY_TIMEOUT = 0.5
+
+
 def _shape(runs: dict[str, dict], humans: tuple[int, ...]) -> list[str]:
-    """The paper's claims about Table 1, checked on our numbers."""
+    """The paper's claims about Table 1, checked on our numbers; where one differs, what in
+    the numbers says why (a time-out rate, the successes a mean time rests on)."""
     lines = []
     for n in humans:
-        disc = {m: runs[f"{m}-{n}"]["metrics"]["discomfort_frequency"] for m in METHODS[1:]}
-        time = {m: runs[f"{m}-{n}"]["metrics"]["mean_success_time"] for m in METHODS[1:]}
+        metrics = {m: runs[f"{m}-{n}"]["metrics"] for m in METHODS[1:]}
+        disc = {m: v["discomfort_frequency"] for m, v in metrics.items()}
+        time = {m: v["mean_success_time"] for m, v in metrics.items()}
         lowest = min(disc, key=disc.get)
         timed = {m: t for m, t in time.items() if t is not None}
         fastest = min(timed, key=timed.get) if timed else None
         most = max(disc, key=disc.get)
         between = min(disc["rgl"], disc["fapl"]) <= disc["sarl"] <= max(disc["rgl"], disc["fapl"])
+        lazy = [m for m, v in metrics.items() if v["timeout_rate"] >= LAZY_TIMEOUT]
+        held = (
+            "differs"
+            if lowest != "fapl"
+            else "holds"
+            if lowest not in lazy
+            else ("holds, but only by not navigating")
+        )
         lines.append(
             f"- {n} humans: lowest discomfort **{LABELS[lowest]}** (paper: FAPL) — "
-            f"{'holds' if lowest == 'fapl' else 'differs'}; fastest "
+            f"{held}; fastest "
             f"**{LABELS[fastest] if fastest else 'none (no successes)'}** and most intrusive "
             f"**{LABELS[most]}** (paper: RGL both) — "
             f"{'holds' if fastest in _RGL and most in _RGL else 'differs'}; SARL's discomfort "
             f"between RGL's and FAPL's — {'holds' if between else 'differs'}."
         )
+        if lazy:
+            lines.append(
+                "  - did not learn to reach the goal (time-out rate ≥ "
+                f"{LAZY_TIMEOUT:.0%}): "
+                + ", ".join(
+                    f"{LABELS[m]} (time-out {metrics[m]['timeout_rate']:.0%}, success "
+                    f"{metrics[m]['success_rate']:.0%})"
+                    for m in lazy
+                )
+                + "; their discomfort is that of a robot that keeps away, not of one that "
+                "navigates politely"
+                + (
+                    f", so the lowest discomfort ({LABELS[lowest]}) says nothing about comfort"
+                    if lowest in lazy
+                    else ""
+                )
+            )
+        if fastest is not None:
+            successes = round(metrics[fastest]["success_rate"] * metrics[fastest]["episodes"])
+            lines.append(
+                f"  - the fastest mean time ({LABELS[fastest]}, {timed[fastest]:.2f} s) is over "
+                f"its {successes} successful test case{'s' * (successes != 1)}"
+                + (
+                    "; " + ", ".join(f"{LABELS[m]} has none" for m in time if time[m] is None)
+                    if len(timed) < len(time)
+                    else ""
+                )
+            )
     return lines
 
 
