@@ -12,6 +12,7 @@ import functools
 import json
 import sys
 from collections.abc import Callable
+from typing import Any
 
 from server.settings import Settings
 
@@ -113,6 +114,22 @@ def _serve(args: argparse.Namespace) -> int:
     from server.db import upgrade
 
     settings = Settings.from_args(args)
+    # A SIGTERM before uvicorn listens for it (while migrating, building the app, starting
+    # up) is kept and stops the server as soon as it runs: uvicorn shuts down gracefully on
+    # SIGTERM, then re-raises the signal through the handler that was installed before it,
+    # so this one must not kill the process either (status 0, as `docker stop` expects).
+    # A handler that only ignored it left a server that had started a moment after the
+    # signal running until it was killed.
+    main = threading.current_thread() is threading.main_thread()
+    stop: dict[str, Any] = {"asked": False, "server": None}
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        stop["asked"] = True
+        if stop["server"] is not None:
+            stop["server"].should_exit = True
+
+    if main:
+        signal.signal(signal.SIGTERM, on_sigterm)
     db = _open_db(settings, check=False)
     try:
         if not args.no_upgrade:
@@ -151,18 +168,16 @@ def _serve(args: argparse.Namespace) -> int:
             access_log=bool(getattr(args, "verbose", False)),
             timeout_graceful_shutdown=5,
         )
-        if threading.current_thread() is threading.main_thread():
-            # uvicorn shuts down gracefully on SIGTERM, then re-raises the signal through the
-            # handler that was installed before it; a no-op one lets us exit with status 0
-            # (as `docker stop` expects) after closing the database.
-            signal.signal(signal.SIGTERM, lambda *_: None)
         # Everything built so far (modules, the app, SQLAlchemy's metadata: ~10^5 objects)
         # lives as long as the process. Frozen, the cyclic GC stops traversing it: a full
         # collection otherwise paused the event loop for 50-150 ms every few seconds,
         # which was most of the p99 latency under load.
         gc.collect()
         gc.freeze()
-        uvicorn.Server(config).run(sockets=[sock])
+        server = uvicorn.Server(config)
+        stop["server"] = server
+        server.should_exit = stop["asked"]  # a SIGTERM came already: start up, then stop
+        server.run(sockets=[sock])
     finally:
         db.dispose()
     return 0
