@@ -94,6 +94,8 @@ def test_tiny_experiment_end_to_end_resumes_and_skips(tmp_path, capsys):
     success = float(fig5["FAPL"][1].split(" ")[0])
     assert success == pytest.approx(runs["fapl-2"]["metrics"]["success_rate"], abs=0.0006)
     assert "## Learning curves" in md and "## What the `tiny` budget shrank" in md
+    code = results["invocations"][0]["code"]  # the checkout's commit, + when it has changes
+    assert code is None or (len(code.rstrip("+")) == 40 and f"- code: {code}" in md)
     for png in ["table1.png", "fig5.png", *[f"curve-{m}.png" for m in METHODS[1:]]]:
         assert f"({png})" in md
         with Image.open(out / png) as im:
@@ -117,6 +119,7 @@ def test_tiny_experiment_end_to_end_resumes_and_skips(tmp_path, capsys):
     said = capsys.readouterr().out
     assert said.count("finished earlier, skipped") == len(METHODS)
     assert [p.stat().st_mtime_ns for p in finals] == mtimes
+    assert "- 2 invocations into this directory:" in (out / "report.md").read_text()
 
     # an interrupted FAPL run resumes from its checkpoint, an unfinished baseline starts
     # again; both give what the uninterrupted runs gave (seeded)

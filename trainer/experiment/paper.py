@@ -105,6 +105,27 @@ def write_json(path: Path, payload: Any) -> None:
     os.replace(tmp, path)
 
 
+def code_version() -> str | None:
+    """The commit of the checkout this code runs from (``+`` if it has uncommitted
+    changes), or None outside a git checkout."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here, capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if commit.returncode != 0:
+        return None
+    return commit.stdout.strip() + ("+" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+
+
 def _hms(seconds: float) -> str:
     s = int(round(seconds))
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
@@ -389,7 +410,13 @@ def run_experiment(
     # what the runs' jobs name, so that a worker knows it sees this experiment's DIR
     meta.setdefault("id", uuid.uuid4().hex)
     out.mkdir(parents=True, exist_ok=True)
-    invocation = {"command": command, "date": _now(), "cpu": cpu_info(), "humans": list(humans)}
+    invocation = {
+        "command": command,
+        "date": _now(),
+        "cpu": cpu_info(),
+        "humans": list(humans),
+        "code": code_version(),
+    }
     if api is not None:
         invocation["service"] = api.base_url
     meta["invocations"].append(invocation)

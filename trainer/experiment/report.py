@@ -95,6 +95,20 @@ def _fig5(runs: dict[str, dict], humans: tuple[int, ...]) -> list[str]:
 LAZY_TIMEOUT = 0.5
 
 
+def _invocations(invocations: list[dict[str, Any]]) -> list[str]:
+    """One line per invocation when the runs come from more than one (a resumed or re-run
+    experiment): when, which code, how long."""
+    if len(invocations) < 2:
+        return [f"- code: {invocations[-1].get('code') or 'unknown (not a git checkout)'}"]
+    lines = [f"- {len(invocations)} invocations into this directory:"]
+    for inv in invocations:
+        lines.append(
+            f"  - {inv['date']}: humans {','.join(map(str, inv['humans']))}, code "
+            f"{inv.get('code') or 'not recorded'}, wall {_hms(inv.get('wall_s', 0.0))}"
+        )
+    return lines
+
+
 def _shape(runs: dict[str, dict], humans: tuple[int, ...]) -> list[str]:
     """The paper's claims about Table 1, checked on our numbers; where one differs, what in
     the numbers says why (a time-out rate, the successes a mean time rests on)."""
@@ -292,6 +306,7 @@ def write_report(
         "",
         f"- command: `{last['command']}`",
         f"- date: {last['date']} (this invocation; all: results.json `invocations`)",
+        *_invocations(meta["invocations"]),
         f"- CPU: {cpu['cpu_model']} ({cpu['cpu_count']} CPUs usable; flags "
         f"{', '.join(cpu['cpu_flags']) or 'none'})",
         *_where(last, runs),
