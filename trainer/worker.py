@@ -135,12 +135,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_handle)
 
 
-def _token(args: argparse.Namespace) -> str | None:
-    if args.token_file is not None:
+def read_token(token_file: Path | None, prog: str) -> str | None:
+    """The operator token of a service client command (``fapl worker``, ``fapl experiment
+    paper --url``): ``--token-file``'s content, else env FAPL_TOKEN; an unreadable file
+    stops ``prog`` with the reason."""
+    if token_file is not None:
         try:
-            return args.token_file.read_text().strip()
+            return token_file.read_text().strip()
         except OSError as exc:
-            raise SystemExit(f"fapl worker: cannot read --token-file: {exc}") from None
+            raise SystemExit(f"{prog}: cannot read --token-file: {exc}") from None
     return os.environ.get("FAPL_TOKEN")
 
 
@@ -149,7 +152,7 @@ def _handle(args: argparse.Namespace) -> int:
         return _child(args.child)
     from server.client import ApiClient
 
-    token = _token(args)
+    token = read_token(args.token_file, "fapl worker")
     if not token:
         print("fapl worker: no token: give --token-file or set FAPL_TOKEN", file=sys.stderr)
         return 2

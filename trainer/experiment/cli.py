@@ -6,7 +6,6 @@ Heavy imports happen in the handler, so ``fapl --help`` stays fast.
 from __future__ import annotations
 
 import argparse
-import os
 import shlex
 import signal
 import sys
@@ -106,15 +105,6 @@ def _sigterm(signum, frame):  # SIGTERM stops like Ctrl-C (train() has its own w
     raise KeyboardInterrupt
 
 
-def _token(args: argparse.Namespace) -> str | None:
-    if args.token_file is not None:
-        try:
-            return args.token_file.read_text().strip()
-        except OSError as exc:
-            raise SystemExit(f"fapl experiment: cannot read --token-file: {exc}") from None
-    return os.environ.get("FAPL_TOKEN")
-
-
 def _paper(args: argparse.Namespace) -> int:
     from trainer.experiment.budgets import BUDGETS
 
@@ -127,8 +117,9 @@ def _paper(args: argparse.Namespace) -> int:
             return 2
         return _run(args, budget, command, None)
     from server.client import ApiClient, ApiError, ApiUnreachable
+    from trainer.worker import read_token
 
-    token = _token(args)
+    token = read_token(args.token_file, "fapl experiment")
     if not token:
         print(
             "fapl experiment: error: --url needs an operator token: give --token-file or set "
