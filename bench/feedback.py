@@ -85,6 +85,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from trainer.config import REWARD_INPUTS, TrainConfig  # noqa: E402
+from trainer.experiment.budgets import SMALL_SAC_SIZES  # noqa: E402
 
 BENCH_START = time.perf_counter()
 
@@ -119,14 +120,9 @@ BUDGETS = {
     ),
 }
 
-# Part 2's SAC network at small: the experiment's default encoder is 64-wide, the MLPs 256.
-_SMALL_SAC = dict(
-    hidden_sizes=(64, 64),
-    encoder_human_hidden=32,
-    encoder_embed_dim=32,
-    encoder_attention_hidden=32,
-    encoder_robot_dim=32,
-)
+# Part 2's SAC network at small: the experiment's small one (the default encoder is
+# 64-wide, the MLPs 256).
+_SMALL_SAC = SMALL_SAC_SIZES
 _TINY_SAC = dict(
     hidden_sizes=(16, 16),
     encoder_human_hidden=8,

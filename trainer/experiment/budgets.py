@@ -133,21 +133,24 @@ _SMALL_PREF = {
 }
 
 
+#: SAC at small, over TrainConfig's: 64-wide MLPs and a 32-wide encoder (also what
+#: bench/feedback.py's part 2 trains at small).
+SMALL_SAC_SIZES: dict[str, Any] = dict(
+    hidden_sizes=(64, 64),
+    encoder_human_hidden=32,
+    encoder_embed_dim=32,
+    encoder_attention_hidden=32,
+    encoder_robot_dim=32,
+)
+
+
 def _small_sac() -> Any:
-    """SAC at small: TrainConfig's SAC with 64-wide MLPs and a 32-wide encoder
-    (bench/feedback.py's part 2 at small)."""
+    """TrainConfig's SAC with :data:`SMALL_SAC_SIZES`."""
     import dataclasses
 
     from trainer.config import TrainConfig
 
-    return dataclasses.replace(
-        TrainConfig().sac,
-        hidden_sizes=(64, 64),
-        encoder_human_hidden=32,
-        encoder_embed_dim=32,
-        encoder_attention_hidden=32,
-        encoder_robot_dim=32,
-    )
+    return dataclasses.replace(TrainConfig().sac, **SMALL_SAC_SIZES)
 
 
 SMALL = Budget(
