@@ -725,7 +725,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             # the episodes are done but pairs are out: give their raters end_wait seconds
             bar.announce(
                 f"episodes done; waiting up to {cfg.end_wait:g} s for the round still out: "
-                + pref.waiting_line()
+                + pref.waiting_line(training=False)
             )
             until = time.monotonic() + cfg.end_wait
             while pref.waiting and time.monotonic() < until:

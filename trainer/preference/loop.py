@@ -484,8 +484,10 @@ class PreferenceReward:
         """Whether a round was asked and is waiting for its judgements."""
         return bool(self.pending)
 
-    def waiting_line(self) -> str:
-        """One line on the pending round (the progress output while people label)."""
+    def waiting_line(self, training: bool = True) -> str:
+        """One line on the pending round (the progress output while people label);
+        ``training``: whether the policy trains on meanwhile (not once the episodes are
+        done)."""
         k = self.cfg.raters_per_pair
         done = sum(len(self._votes.get(key, ())) >= k for key in self.pending)
         some = sum(bool(self._votes.get(key)) for key in self.pending)
@@ -493,7 +495,7 @@ class PreferenceReward:
         return (
             f"preference round {self.rounds + 1}: waiting for judgements, {done}/"
             f"{len(self.pending)} pairs complete ({some} with one), {waited:.0f} s of "
-            f"{self.cfg.round_timeout:g} s; training goes on"
+            f"{self.cfg.round_timeout:g} s" + ("; training goes on" if training else "")
         )
 
     def run_round(
