@@ -193,6 +193,13 @@ def test_docs_name_every_config_field_and_metric_key():
     doc = (root / "docs" / "trainer.md").read_text()
     for f in dataclasses.fields(TrainConfig):
         assert f"`{f.name}`" in doc, f"docs/trainer.md does not describe TrainConfig.{f.name}"
+    # the table's default column is the dataclass default as repr() writes it (a None
+    # resolved later may say to what in parentheses: "None (10,000 / ...)")
+    rows = dict(re.findall(r"^\| `([a-z_0-9]+)` \| `([^`]*)`", doc, re.M))
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in rows and f.default is not dataclasses.MISSING:
+            shown = rows[f.name].split(" (")[0] if f.default is None else rows[f.name]
+            assert shown == repr(f.default), f"docs/trainer.md: {f.name} defaults to {f.default!r}"
     sources = (root / "trainer" / "train.py").read_text() + (
         root / "trainer" / "hybrid.py"
     ).read_text()
