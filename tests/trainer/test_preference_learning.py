@@ -73,7 +73,7 @@ def _curve(
     return points, {"test": test, "truth": truth}
 
 
-#: The fast variant's bar (measured 0.852 and 0.872: docs/preference.md).
+#: The fast variant's bar (measured with the default inputs 0.852 and 0.847: docs/preference.md).
 FAST_SPEARMAN = 0.75
 
 
@@ -121,4 +121,4 @@ def test_reward_learning_reaches_the_issue_targets_over_three_seeds(one_thread):
     assert (rho["disagreement"][:, 0] >= 0.8).all()  # every seed, 300 labels
     assert (rho["disagreement"].mean(0) >= rho["uniform"].mean(0)).all()  # 300 and 500
     assert auc[:, 1].mean() >= 0.8  # 500 labels
-    # measured: disagreement 0.912 / 0.943 / 0.906 at 300, AUC 0.907 / 0.886 / 0.831 at 500
+    # measured with the default inputs (means over seeds): docs/preference.md, "Tests"
