@@ -187,6 +187,28 @@ def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
         assert _same_tensors(_snapshot(tmp_path / "whole", m), _snapshot(tmp_path / "split", m))
 
 
+def test_apl_resume_equals_the_uninterrupted_run(tmp_path):
+    whole = train(tiny(tmp_path, "whole", "apl"))
+    train(tiny(tmp_path, "split", "apl", episodes=3))  # after round 1 of 3 (step 336)
+    mid = _reward(tmp_path / "split")
+    assert mid.fitted and 0 < mid.labels_used < 30  # stopped between rounds, after a fit
+    rest = train(tiny(tmp_path, "split", "apl"), resume=True)
+    assert (rest.episodes, rest.global_step, rest.num_updates) == (
+        whole.episodes,
+        whole.global_step,
+        whole.num_updates,
+    )
+    assert_same_state(whole.agent, rest.agent)
+    same_buffers(tmp_path / "whole", tmp_path / "split")
+    assert reproducible_rows(tmp_path / "whole") == reproducible_rows(tmp_path / "split")
+    a, b = _reward(tmp_path / "whole"), _reward(tmp_path / "split")
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+    assert a.judgements == b.judgements and a.pairs == b.pairs and a.prefs == b.prefs
+    # the relabel share counts the first process's wall time too
+    assert b.wall_before > mid.wall_before > 0
+
+
 def test_a_snapshot_is_the_policy_of_the_last_step_within_its_milestone(tmp_path):
     cfg = tiny(tmp_path, "run", "fapl", snapshot_labels=MILESTONES)
     result = train(cfg)

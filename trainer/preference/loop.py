@@ -48,7 +48,8 @@ learnt return against the ground-truth score on a fixed set of held-out segments
 scripted behaviours x ``heldout_segments``, :func:`~trainer.preference.segments.rollout_segments`,
 drawn from the run's seed, never labelled), ``charts/pref_fit_epochs``, and the wall-clock
 ones ``charts/pref_fit_s``, ``charts/pref_relabel_s``, ``charts/pref_relabel_share`` (all
-relabelling so far over the run's wall time in this process).
+relabelling so far over the run's wall time so far, a resumed run's earlier processes
+included).
 
 Everything random comes from generators derived from the run's seed and is checkpointed
 (selection / fitting generator, the source's state, the entropy statistics, the learner's
@@ -84,6 +85,7 @@ from trainer.reward_model import RewardEnsemble
 
 if TYPE_CHECKING:
     from trainer.config import TrainConfig
+    from trainer.preference.service import ServiceSource
 
 __all__ = ["PREFERENCE_ALGOS", "PoolSegment", "SegmentRecorder", "PreferenceReward"]
 
@@ -221,7 +223,7 @@ class SegmentRecorder:
         self.phase = state.get("phase", "policy")
 
 
-def _service_source(cfg: Any) -> Any:
+def _service_source(cfg: TrainConfig) -> ServiceSource:
     """The labelling service as the judgement source of ``cfg`` (rater "service"), with
     the operator token of the environment variable FAPL_TOKEN."""
     import os
@@ -305,7 +307,8 @@ class PreferenceReward:
             tie_threshold=cfg.rater_tie,
         )
         service = cfg.rater == "service"
-        self.source: Any = (
+        # the in-process raters, or the service (which also publishes and withdraws)
+        self.source: SyntheticSource | ServiceSource = (
             _service_source(cfg)
             if service
             else SyntheticSource(
@@ -336,6 +339,9 @@ class PreferenceReward:
         self.pairs: list[tuple[int, int]] = []
         self.prefs: list[float] = []
         self.relabel_seconds = 0.0
+        # the relabel share's wall time: earlier processes' (a resumed run) + this one's
+        self.wall_before = 0.0
+        self._started = time.perf_counter()
         self.last_metrics: dict[str, float] = {}  # the latest round's (summary.json)
         # the round being answered (a source that answers at once closes it when asked)
         self.pending: dict[str, tuple[PoolSegment, PoolSegment]] = {}
@@ -664,7 +670,7 @@ class PreferenceReward:
                 "charts/pref_relabel_s": relabel_s,
                 "charts/pref_relabel_rows": rows,
                 "charts/pref_relabel_share": self.relabel_seconds
-                / max(wall_seconds + time.perf_counter() - t0, 1e-9),
+                / max(self.wall_before + wall_seconds + time.perf_counter() - t0, 1e-9),
             }
         )
         held = self._heldout_set()
@@ -707,6 +713,7 @@ class PreferenceReward:
             "pairs": list(self.pairs),
             "prefs": list(self.prefs),
             "relabel_seconds": self.relabel_seconds,
+            "wall_seconds": self.wall_before + time.perf_counter() - self._started,
             "last_metrics": dict(self.last_metrics),
             "pending": dict(self.pending),
             "asked_at": self.asked_at,
@@ -734,6 +741,9 @@ class PreferenceReward:
         self.pairs = [tuple(p) for p in state["pairs"]]
         self.prefs = list(state["prefs"])
         self.relabel_seconds = float(state["relabel_seconds"])
+        # checkpoints before it counted only the process's wall time (share overstated)
+        self.wall_before = float(state.get("wall_seconds", 0.0))
+        self._started = time.perf_counter()
         self.last_metrics = dict(state["last_metrics"])
         self.pending = dict(state.get("pending", {}))
         self.asked_at = float(state.get("asked_at", 0.0))
