@@ -66,6 +66,7 @@ __all__ = [
     "StoredDemonstration",
     "MetricPoint",
     "label_for",
+    "ago",
 ]
 
 API_PREFIX = "/api/v1"
@@ -151,6 +152,19 @@ _BY_STATUS = {
 
 def _time(value: str | None) -> datetime | None:
     return None if value is None else datetime.fromisoformat(value.replace("Z", "+00:00"))
+
+
+def ago(when: datetime | None, now: datetime) -> str:
+    """How long before ``now`` ``when`` was, for people: "12 s ago", "4 min ago", "3 h ago",
+    "2 d ago" (rounded down; "—" for None). A job's heartbeat age in the UI's Runs tab and
+    ``fapl jobs list``."""
+    if when is None:
+        return "—"
+    seconds = max(0, int((now - when).total_seconds()))
+    for unit, size in (("d", 86_400), ("h", 3_600), ("min", 60)):
+        if seconds >= size:
+            return f"{seconds // size} {unit} ago"
+    return f"{seconds} s ago"
 
 
 @dataclass(frozen=True)

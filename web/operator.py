@@ -11,11 +11,12 @@ from __future__ import annotations
 import logging
 import threading
 from concurrent.futures import Executor
+from datetime import UTC, datetime
 
 import numpy as np
 
 from envsim.scenarios import PRESETS
-from server.client import ApiClient, ApiError, ApiUnreachable
+from server.client import ApiClient, ApiError, ApiUnreachable, ago
 
 __all__ = ["RunsTab", "AdminTab", "CURVES", "REFRESH_SECONDS"]
 
@@ -132,9 +133,10 @@ class RunsTab(_Refreshing):
 
     def refresh(self) -> None:
         jobs = self.api.list_jobs(limit=20)
+        now = datetime.now(UTC)
         rows = [
-            "| job | kind | status | progress | worker | message |",
-            "|---|---|---|---|---|---|",
+            "| job | kind | status | progress | heartbeat | worker | message |",
+            "|---|---|---|---|---|---|---|",
         ]
         for j in jobs:
             st = self.api.run_status(j.id)
@@ -144,8 +146,8 @@ class RunsTab(_Refreshing):
             if j.progress is not None:
                 progress = f"{100 * j.progress:.0f}% · {progress}"
             rows.append(
-                f"| {j.id} | {_cell(j.kind)} | **{j.status}** | {progress} | {_cell(j.worker)} "
-                f"| {_cell(j.message)} |"
+                f"| {j.id} | {_cell(j.kind)} | **{j.status}** | {progress} "
+                f"| {ago(j.heartbeat_at, now)} | {_cell(j.worker)} | {_cell(j.message)} |"
             )
         self.table.content = "\n".join(rows) if jobs else "No runs yet: launch one below."
         self._refresh_curves()

@@ -347,6 +347,12 @@ def test_operator_and_admin_views(service, ui, pages, seed_pairs, add_rater, tmp
     admin.report_metrics(job.id, [(3, "labels_used", 120.0)])
     wait_text(page, "queued")
     runs = next(p for t in ui.tabs.values() for p in t.extras if isinstance(p, RunsTab))
+    assert "| heartbeat |" in runs.table.content and "| — |" in runs.table.content  # none yet
+    # A worker claims it: the table shows its heartbeat's age and the worker.
+    admin.claim_job("w-browser", lease_s=60)
+    wait_text(page, "w-browser")
+    assert re.search(r"\| \d+ s ago \| w-browser \|", runs.table.content), runs.table.content
+    assert re.search(r"\d+ s ago\s+w-browser", body(page)), body(page)
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and (
         len(runs.plots["success_rate"].data[0]) < 4 or runs.plots["labels_used"].data[1][0] == 0

@@ -15,6 +15,7 @@ from server.client import (
     Conflict,
     Forbidden,
     Unauthorized,
+    ago,
     label_for,
 )
 
@@ -36,6 +37,24 @@ def test_a_choice_maps_back_to_db_order(choice, order):
     }.get((choice, a_shown_left), 0.5)
     with pytest.raises(ValueError, match="display_order"):
         label_for(choice, "LR")
+
+
+def test_ago_says_an_age_in_its_largest_whole_unit():
+    from datetime import UTC, datetime, timedelta
+
+    now = datetime(2026, 1, 1, 12, 0, tzinfo=UTC)
+    for seconds, text in [
+        (0, "0 s ago"),
+        (59.9, "59 s ago"),
+        (60, "1 min ago"),
+        (3599, "59 min ago"),
+        (3600, "1 h ago"),
+        (86_399, "23 h ago"),
+        (2 * 86_400 + 5, "2 d ago"),
+        (-3, "0 s ago"),  # a clock a little ahead of this one
+    ]:
+        assert ago(now - timedelta(seconds=seconds), now) == text, seconds
+    assert ago(None, now) == "—"
 
 
 class DropAfterSending(httpx.BaseTransport):
