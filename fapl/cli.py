@@ -12,6 +12,7 @@ import logging
 import sys
 
 import envsim.cli
+import fapl.jobs
 import fapl.run
 import server.cli
 import trainer.baselines.cli
@@ -31,6 +32,7 @@ COMMAND_MODULES = (
     trainer.baselines.cli,
     trainer.experiment.cli,
     trainer.worker,
+    fapl.jobs,
     trainer.preference.rate,
     server.cli,
     web.cli,

@@ -43,7 +43,7 @@ from trainer.flags import (
     show,
 )
 
-__all__ = ["register"]
+__all__ = ["register", "add_config_options", "given_options"]
 
 
 def _epilog() -> str:
@@ -84,6 +84,51 @@ def _flag_fields() -> list[tuple[Field, Any]]:
     return top + nested
 
 
+def add_config_options(
+    p: argparse.ArgumentParser, skip: frozenset[str] = frozenset()
+) -> dict[str, argparse._ArgumentGroup]:
+    """An option for every config field that is a flag (but the fields in ``skip``), in
+    :data:`~trainer.flags.GROUPS`, each help with its default; returns the groups. Unset
+    options are None (:func:`given_options` reads the set ones)."""
+    groups = {title: p.add_argument_group(title) for title in GROUPS}
+    dests: set[str] = set()
+    for f, default in _flag_fields():
+        fl = flag_of(f)
+        assert fl is not None and f.name not in dests, f.name  # one option per field
+        if f.name in skip:
+            continue
+        dests.add(f.name)
+        text = default_text(f, default)
+        help = fl.help if text is None else f"{fl.help} ({text})"
+        if isinstance(default, bool):  # --no-X turns off what is on by default
+            action = "store_false" if default else "store_true"
+            groups[fl.group].add_argument(
+                option(f), dest=f.name, action=action, default=None, help=help
+            )
+        else:
+            groups[fl.group].add_argument(
+                option(f), dest=f.name, type=parse_type(f), metavar=fl.metavar, help=help
+            )
+    return groups
+
+
+def given_options(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The config fields the options given set: (TrainConfig's, the SACConfig ones)."""
+    from trainer.config import TrainConfig
+
+    top_fields = {f.name for f in fields(TrainConfig)}
+    top: dict[str, Any] = {}
+    sac: dict[str, Any] = {}
+    for f, _ in _flag_fields():
+        value = getattr(args, f.name, None)
+        fl = flag_of(f)
+        if value is None or fl is None:
+            continue
+        given = top if f.name in top_fields else sac
+        given.update(dict.fromkeys((f.name, *fl.sets), value))
+    return top, sac
+
+
 def register(subparsers: Any) -> None:
     """Add ``train`` to the ``fapl`` command line."""
     p = subparsers.add_parser(
@@ -97,23 +142,7 @@ def register(subparsers: Any) -> None:
         epilog=_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    groups = {title: p.add_argument_group(title) for title in GROUPS}
-    dests: set[str] = set()
-    for f, default in _flag_fields():
-        fl = flag_of(f)
-        assert fl is not None and f.name not in dests, f.name  # one option per field
-        dests.add(f.name)
-        text = default_text(f, default)
-        help = fl.help if text is None else f"{fl.help} ({text})"
-        if isinstance(default, bool):  # --no-X turns off what is on by default
-            action = "store_false" if default else "store_true"
-            groups[fl.group].add_argument(
-                option(f), dest=f.name, action=action, default=None, help=help
-            )
-        else:
-            groups[fl.group].add_argument(
-                option(f), dest=f.name, type=parse_type(f), metavar=fl.metavar, help=help
-            )
+    groups = add_config_options(p)
     groups[RUN].add_argument(
         "--resume", metavar="DIR", help="continue the run in DIR from its checkpoint"
     )
@@ -132,16 +161,7 @@ def build_config(args: argparse.Namespace) -> tuple[Any, bool]:
     ``--resume``: the run's saved values)."""
     from trainer.config import RESUMABLE_FIELDS, TrainConfig
 
-    top_fields = {f.name for f in fields(TrainConfig)}
-    top: dict[str, Any] = {}
-    sac: dict[str, Any] = {}
-    for f, _ in _flag_fields():
-        value = getattr(args, f.name, None)
-        fl = flag_of(f)
-        if value is None or fl is None:
-            continue
-        given = top if f.name in top_fields else sac
-        given.update(dict.fromkeys((f.name, *fl.sets), value))
+    top, sac = given_options(args)
     if args.resume is not None:
         path = Path(args.resume) / "config.json"
         if not path.is_file():

@@ -62,7 +62,16 @@ from typing import Any
 
 from server.settings import store_location
 
-__all__ = ["KINDS", "TRAINING_KINDS", "EXPERIMENT_RUN", "register", "run_job", "work"]
+__all__ = [
+    "KINDS",
+    "TRAINING_KINDS",
+    "EXPERIMENT_RUN",
+    "WORKER_FIELDS",
+    "register",
+    "run_job",
+    "training_config",
+    "work",
+]
 
 #: Training job kinds (TrainConfig's algos; the operators' launch form offers these).
 TRAINING_KINDS = ("sac", "fapl", "apl")
@@ -461,28 +470,54 @@ def _prepare_training(
 ) -> tuple[Path, dict[str, Any], dict[str, str] | None]:
     """A ``sac`` / ``fapl`` / ``apl`` job's run directory, child config (TrainConfig
     fields) and child environment (None: the worker's)."""
-    from trainer.config import TrainConfig
-
     out = (runs_dir / f"job-{job.id}").resolve()
-    if job.config.get("algo", job.kind) != job.kind:
-        raise _Refused(f"bad config: algo {job.config['algo']!r} in a job of kind {job.kind!r}")
-    config = {**job.config, "algo": job.kind, "out": str(out)}
-    env = None
-    if job.kind != "sac" and config.get("rater") == "service":
-        if store is None:
-            raise _Refused("bad config: rater 'service' needs a worker started with --store")
-        config.update(
-            service_url=api.base_url,
-            service_run=job.id,
-            service_store=store if isinstance(store, str) else str(store.resolve()),
-        )
-        env = {**os.environ, "FAPL_TOKEN": api.token or ""}
+    service = None
+    if store is not None:
+        where = store if isinstance(store, str) else str(store.resolve())
+        service = (api.base_url, job.id, where)
     try:
-        TrainConfig.from_dict(config)
-    except (TypeError, ValueError) as exc:
+        config = training_config(job.kind, job.config, out=str(out), service=service)
+    except ValueError as exc:
         raise _Refused(f"bad config: {exc}") from None
+    env = None
+    if job.kind != "sac" and config.get("rater") == "service":  # the service's raters label
+        env = {**os.environ, "FAPL_TOKEN": api.token or ""}
     out.mkdir(parents=True, exist_ok=True)
     return out, config, env
+
+
+#: The config fields a worker sets for a training job (``fapl jobs submit`` refuses a config
+#: giving them; ``algo`` is the job's kind).
+WORKER_FIELDS = ("out", "service_url", "service_run", "service_store")
+
+
+def training_config(
+    kind: str,
+    config: dict[str, Any],
+    *,
+    out: str,
+    service: tuple[str, int, str] | None,
+) -> dict[str, Any]:
+    """The :class:`trainer.config.TrainConfig` fields a ``sac`` / ``fapl`` / ``apl`` job
+    trains with: its ``config``, ``algo`` its kind, ``out`` its run directory and, when
+    its service's raters label it (rater "service"), where the service is: ``service``
+    (base URL, the job's id, the segment store; None: this worker has no store). Raises
+    ValueError naming the field when that is no valid TrainConfig, or the config names
+    another algo than the kind."""
+    from trainer.config import TrainConfig
+
+    if config.get("algo", kind) != kind:
+        raise ValueError(f"algo {config['algo']!r} in a job of kind {kind!r}")
+    filled = {**config, "algo": kind, "out": out}
+    if kind != "sac" and filled.get("rater") == "service":
+        if service is None:
+            raise ValueError("rater 'service' needs a worker started with --store")
+        filled.update(zip(("service_url", "service_run", "service_store"), service, strict=True))
+    try:
+        TrainConfig.from_dict(filled)
+    except TypeError as exc:  # a field of the wrong type the dataclass itself refused
+        raise ValueError(str(exc)) from None
+    return filled
 
 
 def _prepare_experiment_run(
