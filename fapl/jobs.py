@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from dataclasses import asdict
 from datetime import UTC, datetime
@@ -32,7 +31,7 @@ from typing import Any
 
 from trainer.cli import add_config_options, given_options
 from trainer.flags import PREFERENCE
-from trainer.worker import TRAINING_KINDS, WORKER_FIELDS
+from trainer.worker import TRAINING_KINDS, WORKER_FIELDS, add_service_options
 
 __all__ = ["register"]
 
@@ -48,18 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     sub = p.add_subparsers(dest="jobs_command", metavar="ACTION", required=True)
     service = argparse.ArgumentParser(add_help=False)
-    service.add_argument(
-        "--url",
-        default=os.environ.get("FAPL_URL", "http://127.0.0.1:8000"),
-        help="the service's base URL (env FAPL_URL; default http://127.0.0.1:8000)",
-    )
-    service.add_argument(
-        "--token-file",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="file holding an operator or admin token (else env FAPL_TOKEN)",
-    )
+    add_service_options(service)
     as_json = argparse.ArgumentParser(add_help=False)
     as_json.add_argument("--json", action="store_true", help="print JSON instead of text")
 

@@ -92,17 +92,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "renewing each job's lease with heartbeats; a job whose worker died is taken over "
         "and resumed from its checkpoint.",
     )
-    p.add_argument(
-        "--url",
-        default=os.environ.get("FAPL_URL", "http://127.0.0.1:8000"),
-        help="the service's base URL (env FAPL_URL; default http://127.0.0.1:8000)",
-    )
-    p.add_argument(
-        "--token-file",
-        type=Path,
-        default=None,
-        help="file holding an operator or admin token (else env FAPL_TOKEN)",
-    )
+    add_service_options(p)
     p.add_argument(
         "--runs-dir",
         type=Path,
@@ -142,6 +132,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     # fapl run's local worker: stop (with the job's checkpoint) when fapl run is gone
     p.add_argument("--exit-with-parent", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(handler=_handle)
+
+
+def add_service_options(p: argparse.ArgumentParser) -> None:
+    """``--url`` and ``--token-file`` of a command that is an operator's client of the
+    service (``fapl worker``, ``fapl jobs``); :func:`read_token` reads the token."""
+    p.add_argument(
+        "--url",
+        default=os.environ.get("FAPL_URL", "http://127.0.0.1:8000"),
+        help="the service's base URL (env FAPL_URL; default http://127.0.0.1:8000)",
+    )
+    p.add_argument(
+        "--token-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="file holding an operator or admin token (else env FAPL_TOKEN)",
+    )
 
 
 def read_token(token_file: Path | None, prog: str) -> str | None:
