@@ -597,10 +597,11 @@ def _child(spec_path: Path) -> int:
         else:
             print(f"training process {pid}: {exc} before training started; stopped", flush=True)
         return 143
-    except KeyboardInterrupt as exc:  # TrainingInterrupted: APL / FAPL checkpointed
-        if not experiment:
-            raise
-        print(f"run process {pid}: {exc}; stopped (the next attempt resumes)", flush=True)
+    except KeyboardInterrupt as exc:  # TrainingInterrupted: it wrote its checkpoint first
+        if experiment:  # APL / FAPL checkpointed
+            print(f"run process {pid}: {exc}; stopped (the next attempt resumes)", flush=True)
+        else:  # a cancel, a worker stopping or dead: where a takeover resumes
+            print(f"training process {pid}: {exc}", flush=True)
         return 143
     print(summary, flush=True)  # the last line: the job's message once it is done
     return 0

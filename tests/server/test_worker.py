@@ -1,6 +1,7 @@
 """``fapl worker`` end to end: a real service, a real worker process, a real (tiny) training
 run. The job is claimed, its lease renewed with progress, it finishes as done; a bad config
-fails the job with the field's name; cancel stops the child at its next heartbeat."""
+fails the job with the field's name; cancel stops the child at its next heartbeat, with a
+checkpoint it resumes from."""
 
 from __future__ import annotations
 
@@ -151,30 +152,40 @@ def test_the_launch_forms_defaults_make_a_config_a_worker_accepts(rater):
 
 
 @pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # leases on both: test_job_leases
-def test_cancel_stops_the_training_child(service, tmp_path):
+def test_cancel_stops_the_training_child_with_a_checkpoint_it_resumes_from(service, tmp_path):
+    """Cancel: the next heartbeat answers stop, the child writes a checkpoint at the end of
+    its step and exits; the checkpoint loads and a run resumed from it trains on."""
+    from trainer.checkpoint import has_checkpoint, read_meta
+    from trainer.config import TrainConfig
+    from trainer.train import load_agent, train
+
     s, c, token_file = service
-    long = {**TINY, "episodes": 100_000, "eval_every": 0}
+    long = {**TINY, "episodes": 100_000, "eval_every": 0, "progress_every": 0.5}
     job = c.post(f"{V}/jobs", json={"kind": "sac", "config": long}).json()
-    proc = worker(s.base_url, token_file, tmp_path / "runs", "--lease", "10", "--heartbeat", "1")
+    runs = tmp_path / "runs"
+    proc = worker(s.base_url, token_file, runs, "--lease", "10", "--heartbeat", "1")
     try:
-        wait_for(c, job["id"], ("running",))
-        time.sleep(3)  # the child is training
+        read_until(proc, " eta ", timeout=300)  # a summary line: the child is training
         assert c.post(f"{V}/jobs/{job['id']}/cancel").json()["status"] == "cancelled"
-        deadline = time.monotonic() + 60
-        lines = []
-        assert proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            lines.append(line)
-            if f"job {job['id']}: cancelled" in line:
-                break
-        else:
-            raise AssertionError("".join(lines))
+        out = "".join(read_until(proc, f"job {job['id']}: cancelled", timeout=60))
         assert c.get(f"{V}/jobs/{job['id']}").json()["status"] == "cancelled"
     finally:
         proc.terminate()
         proc.wait(timeout=30)
     assert proc.returncode == 0
+    run = runs / f"job-{job['id']}"
+    assert has_checkpoint(run), out
+    log = (run / "train.log").read_text()
+    assert "SIGTERM: training stopped, checkpoint in" in log, log  # the one SIGTERM wrote it
+    assert "Traceback" not in log, log  # a clean stop
+    counters = read_meta(run)["counters"]
+    assert counters["global_step"] > 0, counters
+    load_agent(run)  # the agent loads
+    cfg = TrainConfig.from_saved(read_meta(run)["config"])
+    assert cfg.out == str(run) and cfg.episodes == 100_000
+    resumed = train(cfg.replace(episodes=counters["episodes"] + 2, progress=False), resume=True)
+    assert resumed.episodes >= counters["episodes"] + 2
+    assert resumed.global_step > counters["global_step"]
 
 
 def read_until(proc, needle, timeout=120):
