@@ -256,6 +256,8 @@ def test_the_policy_trains_on_while_a_round_is_out(monkeypatch, tmp_path, one_th
     def collect(self, bufs, global_step, wall_seconds):
         metrics = real_collect(self, bufs, global_step, wall_seconds)
         seen.append((global_step, len(updates), metrics is not None))
+        if len(seen) > 50 and all(step == global_step for step, _, _ in seen[-50:]):
+            raise AssertionError(f"50 polls at step {global_step}: the loop waits for raters")
         return metrics
 
     monkeypatch.setattr(PreferenceReward, "collect", collect)
