@@ -142,16 +142,10 @@ def job_config(kind: str, file_config: dict[str, Any], args: argparse.Namespace)
     config = dict(file_config)
     top, sac = given_options(args)
     config.update(top)
-    if sac:  # over the file's SAC fields, else over TrainConfig's sac (the default --help shows)
-        base = config.get("sac")
-        if not isinstance(base, dict):
-            from dataclasses import fields
-
-            from trainer.config import TrainConfig
-            from trainer.flags import default_of
-
-            base = asdict(default_of(next(f for f in fields(TrainConfig) if f.name == "sac")))
-        config["sac"] = {**base, **sac}
+    if sac:  # over the file's SAC fields (TrainConfig.from_dict fills in the rest)
+        base = config.get("sac", {})
+        if isinstance(base, dict):  # else the check below refuses the file's value
+            config["sac"] = {**base, **sac}
     if isinstance(config.get("sac"), dict) and "hidden_sizes" in config["sac"]:
         config["sac"]["hidden_sizes"] = list(config["sac"]["hidden_sizes"])  # JSON
     given = [name for name in WORKER_FIELDS if name in config]

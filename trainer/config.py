@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from trainer.expert import ExpertConfig
-from trainer.flags import HYBRID, OUTPUT, PREFERENCE, REPLAY, RUN, flag, sizes
+from trainer.flags import HYBRID, OUTPUT, PREFERENCE, REPLAY, RUN, default_of, flag, sizes
 from trainer.sac_config import SACConfig
 
 __all__ = ["REWARDS", "ALGOS", "SELECTIONS", "RATERS", "RESUMABLE_FIELDS", "TrainConfig"]
@@ -637,10 +637,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: unknown field(s) {unknown}")
         kw = dict(values)
         if "sac" in kw and isinstance(kw["sac"], Mapping):
-            sac = dict(kw["sac"])
-            if "hidden_sizes" in sac:
-                sac["hidden_sizes"] = tuple(sac["hidden_sizes"])
-            kw["sac"] = SACConfig.from_dict(sac)
+            # a partial table (a job's config) fills in TrainConfig's SAC, not SACConfig's
+            # own defaults (tau and init_alpha differ: what fapl train --help shows)
+            default = default_of(next(f for f in fields(cls) if f.name == "sac"))
+            kw["sac"] = SACConfig.from_dict({**asdict(default), **kw["sac"]})
         if "expert" in kw and isinstance(kw["expert"], Mapping):
             ek = {f.name for f in fields(ExpertConfig)}
             bad = sorted(set(kw["expert"]) - ek)

@@ -49,11 +49,15 @@ def test_submit_list_show_cancel(service, tmp_path, capsys, fapl_cli):
         "episodes": 4000,
         "raters_per_pair": 2,
     }
-    # A SAC option without a [sac] table: over TrainConfig's sac (the default --help shows).
+    # A SAC option without a [sac] table: the job says only that; the worker's config fills
+    # in TrainConfig's sac (the defaults --help shows), not SACConfig's own.
     code, out, _ = jobs(capsys, "submit", "sac", *auth, "--lr", "0.001", "--json")
     assert code == 0
     sac = json.loads(out)
-    assert sac["config"]["sac"]["actor_lr"] == 0.001 and sac["config"]["sac"]["tau"] == 0.02
+    assert sac["config"]["sac"] == {"actor_lr": 0.001, "critic_lr": 0.001, "alpha_lr": 0.001}
+    from trainer.config import TrainConfig
+
+    assert TrainConfig.from_dict(sac["config"]).sac.tau == TrainConfig().sac.tau == 0.02
 
     code, out, _ = jobs(capsys, "list", *auth)
     assert code == 0

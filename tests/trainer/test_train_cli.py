@@ -300,3 +300,13 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_uninterrupted_run(tmp_p
     assert json.loads((whole / "summary.json").read_text()) == json.loads(
         (split / "summary.json").read_text()
     )
+
+
+def test_a_partial_sac_table_fills_in_train_configs_sac_defaults():
+    # a job's config may give a few SAC fields; the rest are fapl train's (tau 0.02,
+    # init_alpha 1e-3), not SACConfig's own (0.005, 0.1)
+    cfg = TrainConfig.from_dict({"sac": {"hidden_sizes": [64, 64], "actor_lr": 1e-3}})
+    assert cfg.sac.hidden_sizes == (64, 64) and cfg.sac.actor_lr == 1e-3
+    default = TrainConfig().sac
+    assert (cfg.sac.tau, cfg.sac.init_alpha) == (default.tau, default.init_alpha)
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
