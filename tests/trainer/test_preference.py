@@ -3,6 +3,7 @@ segments and scores, relabelling (the learning test is in test_preference_learni
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -207,6 +208,12 @@ def test_aggregate_is_the_mean_preference_optionally_weighted_by_gold_reliabilit
     assert rel == {"good": 2 / 3, "bad": 1 / 3, "meh": 0.5}
     weighted = aggregate(js, rel)
     assert weighted["q"] == pytest.approx((2 / 3 * 1.0 + 0.5 * 0.5) / (2 / 3 + 1 / 3 + 0.5))
+    # the same judgements in any arrival order: the same label, to the last bit (summed in
+    # arrival order, these weights give two values)
+    w = {"a": 0.1, "b": 0.2, "c": 0.3, "d": 0.7}
+    votes = [Judgement(i, "p", r, v) for i, (r, v) in enumerate(zip(w, (1.0, 0.5, 1.0, 0.0)))]
+    means = {aggregate(order, w)["p"] for order in itertools.permutations(votes)}
+    assert len(means) == 1, means
     with pytest.raises(ValueError, match="gold"):
         Pair("x", "a", "b", is_gold=True)
 

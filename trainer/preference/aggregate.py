@@ -10,6 +10,7 @@ judgement gets 0.5, the weight of a coin). Weights of 0 drop a rater.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 
 from trainer.preference.source import Judgement, Pair
@@ -42,16 +43,18 @@ def aggregate(
     """pair key -> (weighted) mean preference of its non-skip judgements, in first-seen order.
 
     Pairs with only skips (or only zero-weight raters) are left out. ``weights``: rater ->
-    weight >= 0 (raters missing from it weigh 1).
+    weight >= 0 (raters missing from it weigh 1). The sums are exactly rounded
+    (``math.fsum``), so a label does not depend on the order its judgements arrived in.
     """
-    total: dict[str, float] = {}
-    mass: dict[str, float] = {}
+    terms: dict[str, list[float]] = {}
+    masses: dict[str, list[float]] = {}
     for j in judgements:
         if j.preference is None:
             continue
         w = 1.0 if weights is None else float(weights.get(j.rater, 1.0))
         if w < 0:
             raise ValueError(f"rater {j.rater!r} has a negative weight {w}")
-        total[j.pair] = total.get(j.pair, 0.0) + w * j.preference
-        mass[j.pair] = mass.get(j.pair, 0.0) + w
-    return {k: total[k] / mass[k] for k in total if mass[k] > 0}
+        terms.setdefault(j.pair, []).append(w * j.preference)
+        masses.setdefault(j.pair, []).append(w)
+    mass = {k: math.fsum(v) for k, v in masses.items()}
+    return {k: math.fsum(terms[k]) / mass[k] for k in terms if mass[k] > 0}
