@@ -41,8 +41,20 @@ def test_publish_request_poll_resume_withdraw(service):
     assert isinstance(source, JudgementSource)
     rng = np.random.default_rng(0)
     segs = [random_segment(rng, length=10, n_humans=2, episode=i) for i in range(8)]
-    source.publish(segs)
+    first_file = source.publish(segs)
     ids = [x.segment_id for x in segs]
+    # an attempt killed after publishing, before its checkpoint said so, publishes the same
+    # segments again when it comes to that round: they stay where they are
+    again = ServiceSource(api, run, store=SegmentStore(store.root))
+    more_seg = random_segment(rng, length=10, n_humans=2, episode=8)
+    assert again.publish(segs[:2]) is None
+    other = again.publish([segs[2], more_seg])
+    assert other not in (None, first_file) and len(SegmentStore(store.root)) == 9
+    assert store.locate(ids[2]).path.name == first_file
+    assert store.locate(more_seg.segment_id).path.name == other
+    clash = random_segment(rng, length=10, n_humans=2, episode=0, segment_id=ids[0])
+    with pytest.raises(ValueError, match="other metadata"):
+        again.publish([clash])
     pairs = [Pair(f"p{i}", ids[2 * i], ids[2 * i + 1]) for i in range(3)]
     source.request(pairs, priorities=[0.1, 5.0, 1.0])
     source.request(pairs[:1])  # registering a pair again is a no-op

@@ -6,7 +6,9 @@ the UI and never opens its database:
 
 - :meth:`~ServiceSource.publish` writes segments to the MCAP segment store the service reads
   (one file per batch, written under a temporary name and renamed: the service never serves
-  a half-written file) and registers them (``POST /segments``) under the run;
+  a half-written file) and registers them (``POST /segments``) under the run; segments
+  already in the store (published by an attempt killed before it checkpointed) are
+  registered where they are, not written again;
 - :meth:`~ServiceSource.request` registers the pairs as queries of the run (``POST
   /queries``), each with a priority (the loop passes the ensemble's disagreement: the most
   informative pairs are offered to raters first) and the number of raters each needs;
@@ -64,14 +66,32 @@ class ServiceSource:
         """The id of the last judgement handed out (0 before the first)."""
         return self._cursor
 
-    def publish(self, segments: Sequence[Any]) -> str:
+    def publish(self, segments: Sequence[Any]) -> str | None:
         """Write ``segments`` (:class:`server.store.Segment`) to the store as one file and
-        register them under the run; returns the file's name."""
+        register them under the run; returns the file's name.
+
+        Segments the store already holds -- an attempt of the run that was killed after
+        publishing them, before its checkpoint said so, resumed and came to the same round
+        -- are not written again: they are registered with the file that holds them (None
+        is returned when that is every one). A stored segment of the same id whose
+        metadata differs is an error: the id would name two different segments."""
         if self.store is None:
             raise ValueError("ServiceSource.publish needs the segment store (store=...)")
         if not segments:
             raise ValueError("publish: no segments")
-        path = self.store.write_segments(list(segments))
+        self.store.refresh()
+        files: dict[str, str] = {}
+        for s in segments:
+            if s.segment_id in self.store:
+                ref = self.store.locate(s.segment_id)
+                if ref.meta != s.meta:
+                    raise ValueError(
+                        f"publish: segment {s.segment_id!r} is already in the store "
+                        f"({ref.path.name}) with other metadata"
+                    )
+                files[s.segment_id] = ref.path.name
+        new = [s for s in segments if s.segment_id not in files]
+        name = self.store.write_segments(new).name if new else None
         rows = [
             {
                 "id": s.segment_id,
@@ -80,12 +100,12 @@ class ServiceSource:
                 "source": s.meta.source,
                 "start_step": s.meta.start_step,
                 "length": s.meta.length,
-                "store_file": path.name,
+                "store_file": files.get(s.segment_id, name),
             }
             for s in segments
         ]
         self.api.register_segments(rows)
-        return path.name
+        return name
 
     def request(self, pairs: Sequence[Pair], priorities: Sequence[float] | None = None) -> None:
         """Register ``pairs`` as the run's queries (highest ``priorities`` offered first)."""
