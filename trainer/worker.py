@@ -336,6 +336,7 @@ def run_job(
     "failed", "cancelled", "lost" (another attempt holds it) or "stopped" (this worker was
     asked to stop: the child checkpointed, the lease runs out and another worker resumes)."""
     from server.client import TRANSIENT, Conflict
+    from trainer.checkpoint import has_checkpoint
 
     def patiently(call: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         """``call`` sent again every few seconds while the service cannot answer (down,
@@ -366,7 +367,7 @@ def run_job(
         _say(f"job {job.id}: failed, {exc}")
         return "failed"
     spec = out / "job.json"
-    resume = (out / "checkpoint").exists()
+    resume = has_checkpoint(out)
     # the child decides on resuming
     spec.write_text(json.dumps({"kind": job.kind, "out": str(out), "config": config}))
     how = "resuming from its checkpoint" if resume else "starting"
@@ -609,12 +610,14 @@ def _child(spec_path: Path) -> int:
 
 def _train_job(spec: dict[str, Any], out: Path) -> str:
     """Train (or resume) the job; returns its one-line summary."""
+    from trainer.checkpoint import has_checkpoint
     from trainer.config import TrainConfig
     from trainer.train import train
 
     cfg = TrainConfig.from_dict(spec["config"])
-    # Decided under the lock: the checkpoint the previous attempt left when it stopped.
-    result = train(cfg, resume=(out / "checkpoint").exists())
+    # Decided under the lock: the checkpoint the previous attempt left when it stopped (or
+    # the previous one, checkpoint.old, when it was killed while replacing it).
+    result = train(cfg, resume=has_checkpoint(out))
     ev = result.final_eval or {}
     summary = ", ".join(f"{k} {ev[k]:.3f}" for k in ("success_rate", "collision_rate") if k in ev)
     return f"trained {result.episodes} episodes -> {result.out}; eval {summary or 'none'}"
