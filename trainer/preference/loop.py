@@ -349,6 +349,8 @@ class PreferenceReward:
         self.published: set[str] = set()  # segment ids written to the service's store
         self.labelled: dict[str, int] = {}  # pair key -> its index in pairs / prefs
         self.late = 0  # judgements that came after their round closed
+        # a round chosen but not taken by the service (down): asked again as it is
+        self.unasked: tuple[list[tuple[str, PoolSegment, PoolSegment]], list[float]] | None = None
         self._votes: dict[str, list[Judgement]] = {}
         self._last_poll = -np.inf
         self.service_error: str | None = None  # the last failure to reach the service
@@ -510,17 +512,19 @@ class PreferenceReward:
         """Ask one preference round (module docstring) and, when the source answers at once
         (the synthetic rater), close it: its metrics. None when the pool gave no new pair or
         the round waits for its judgements (:meth:`collect` closes it later)."""
-        want = min(self.cfg.labels_per_round, self.cfg.labels - self.labels_used)
-        if len(self.recorder.candidates()) < 2:
-            return None
-        asked_before = set(self.asked)
-        chosen, priorities = self._choose(want)
-        if not chosen:
-            return None
-        queries = []
-        for a, bb in chosen:
-            key = f"q{self.labels_used + len(queries) + 1}"
-            queries.append((key, a, bb))
+        if self.unasked is not None:  # the round the service could not take: the same pairs
+            queries, priorities = self.unasked
+        else:
+            want = min(self.cfg.labels_per_round, self.cfg.labels - self.labels_used)
+            if len(self.recorder.candidates()) < 2:
+                return None
+            chosen, priorities = self._choose(want)
+            if not chosen:
+                return None
+            queries = []
+            for a, bb in chosen:
+                key = f"q{self.labels_used + len(queries) + 1}"
+                queries.append((key, a, bb))
         pairs = [Pair(k, a.segment_id, bb.segment_id) for k, a, bb in queries]
         if isinstance(self.source, SyntheticSource):
             self._scores.clear()
@@ -535,10 +539,13 @@ class PreferenceReward:
             except Exception as exc:  # ask again at the next poll; nothing was counted
                 if not _service_down(exc):
                     raise
-                self.asked = asked_before
+                # The same pairs under the same keys: the service may have registered them
+                # before the answer was lost, and a key names one pair for good.
+                self.unasked = (queries, priorities)
                 self._last_poll = time.monotonic()
                 self.service_error = str(exc)
                 return None
+        self.unasked = None
         self.labels_used += len(queries)
         self.pending = {k: (a, bb) for k, a, bb in queries}
         self.asked_at = time.time()
@@ -720,6 +727,7 @@ class PreferenceReward:
             "published": sorted(self.published),
             "labelled": dict(self.labelled),
             "late": self.late,
+            "unasked": self.unasked,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -749,6 +757,7 @@ class PreferenceReward:
         self.asked_at = float(state.get("asked_at", 0.0))
         self.published = set(state.get("published", ()))
         self.late = int(state.get("late", 0))
+        self.unasked = state.get("unasked")
         self._votes = {}
         for j in self.judgements:
             self._votes.setdefault(j.pair, []).append(j)
