@@ -211,7 +211,8 @@ def test_aggregate_is_the_mean_preference_optionally_weighted_by_gold_reliabilit
     # the same judgements in any arrival order: the same label, to the last bit (summed in
     # arrival order, these weights give two values)
     w = {"a": 0.1, "b": 0.2, "c": 0.3, "d": 0.7}
-    votes = [Judgement(i, "p", r, v) for i, (r, v) in enumerate(zip(w, (1.0, 0.5, 1.0, 0.0)))]
+    answers = zip(w, (1.0, 0.5, 1.0, 0.0), strict=True)
+    votes = [Judgement(i, "p", r, v) for i, (r, v) in enumerate(answers)]
     means = {aggregate(order, w)["p"] for order in itertools.permutations(votes)}
     assert len(means) == 1, means
     with pytest.raises(ValueError, match="gold"):
