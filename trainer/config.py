@@ -277,6 +277,21 @@ class TrainConfig:
     to this many seconds for them to be judged (the round then closes as any other: refit,
     relabel, the summary counts its labels); what is still open after it is withdrawn. 0:
     withdraw at once (nobody labels for a finished run either way)."""
+    wait_for_rounds: bool = field(
+        default=False,
+        metadata=flag(
+            "--rater service: no step while a round is out: the run depends on the judgements only",
+            PREFERENCE,
+            default="off",
+        ),
+    )
+    """rater "service": while a round's pairs are out, do not step the environment or train
+    SAC: wait (polling every ``poll_every`` s) until the round closes, at the start of the
+    step after the one that asked it, also when the episodes are done (``end_wait`` is then
+    not used). The run then depends on the judgements only, not on when they came: with
+    deterministic raters and every round closing complete (not by ``round_timeout``) it is
+    the same run bit for bit however fast they are, and however often its worker was killed
+    and the job resumed. Off: training goes on while people label."""
     poll_every: float = field(
         default=2.0,
         metadata=flag("--rater service: seconds between polls for judgements", PREFERENCE),
@@ -507,6 +522,11 @@ class TrainConfig:
                         )
                 integer("service_run", 1)
         else:
+            if self.wait_for_rounds is True:
+                raise ValueError(
+                    f"TrainConfig.wait_for_rounds is for rater 'service' only (the synthetic "
+                    f"rater answers at once), got True with rater {self.rater!r}"
+                )
             for name in ("service_url", "service_run", "service_store"):
                 if getattr(self, name) is not None:
                     raise ValueError(
@@ -590,7 +610,7 @@ class TrainConfig:
             ):
                 raise fail(name, "a finite number >= 0")
         integer("log_every", 1)
-        for name in ("tensorboard", "progress"):
+        for name in ("tensorboard", "progress", "wait_for_rounds"):
             if not isinstance(getattr(self, name), bool):
                 raise fail(name, "a bool")
         integer("torch_threads", 1)

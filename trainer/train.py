@@ -14,7 +14,9 @@
    log finished episodes, run ``updates_per_step`` SAC updates per transition once
    ``learning_starts`` transitions were collected, evaluate once ``first_eval_at`` episodes
    finished and every ``eval_every`` episodes, checkpoint every ``checkpoint_every``
-   episodes and every ``checkpoint_minutes`` minutes;
+   episodes and every ``checkpoint_minutes`` minutes, and (rater "service") after every
+   step that asked or closed a preference round; with ``wait_for_rounds``, a step that
+   finds a round out first waits for it to close;
 5. write the final checkpoint, then the final evaluation and ``summary.json``.
 
 Label milestones (FAPL / APL, ``cfg.snapshot_labels``): the policy of milestone M is the
@@ -42,7 +44,11 @@ and continues as if it had never happened. Only :data:`trainer.config.RESUMABLE_
 Every checkpoint is taken at the same point of the loop -- the end of a vector step, after
 its updates, evaluation and logging -- and writing one changes no state, so a checkpoint
 may come at any step: resuming from a time-based (wall-clock dependent) one gives the same
-run as from any other. Evaluations, on the contrary, are scheduled in episodes only.
+run as from any other. Evaluations, on the contrary, are scheduled in episodes only. With
+the labelling service (rater "service") a step that asked a round or closed one also ends
+with a checkpoint: what the service holds (segments, queries, judgements read) is then in
+it, and a run killed with -9 before it resumes from the one before, with no round out
+since, so it comes to the same round and asks it again as it was (docs/preference.md).
 
 Stopping: while :func:`train` runs in the main thread, SIGINT (Ctrl-C) and SIGTERM only set
 a flag; at the end of the current vector step (or before the first, when the signal came
@@ -425,6 +431,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         loop.episodes_done,
     )
     last_checkpoint = _clock()
+    last_checkpoint_step = [-1]  # loop.global_step of the last checkpoint written
 
     def consider_best(metrics: dict[str, Any]) -> None:
         # The evaluation cases double as a validation set: keep the best agent so far.
@@ -464,6 +471,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             ),
         )
         last_checkpoint = _clock()
+        last_checkpoint_step[0] = loop.global_step
         if not quiet:
             bar.announce(f"checkpoint: episode {loop.episodes_done} -> {path}")
         return path
@@ -512,12 +520,15 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         )
 
     waiting_said = [0.0]  # when the last "waiting for judgements" line was shown
+    # A service round was asked or closed in this step: its end checkpoints (module doc).
+    round_moved = [False]
 
     def preference_round() -> None:
         assert pref is not None
         explored = pref.phase == "explore"
         if pref.waiting:
             metrics = pref.collect([eb, b], loop.global_step, time.perf_counter() - t0)
+            round_moved[0] |= metrics is not None
         else:
             # a milestone this round may pass: keep the policy as it is before the round
             before = pref.labels_used
@@ -528,13 +539,18 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                 if pref.labels_used > m:
                     assert held is not None
                     snapshot(m, held, before)
+            round_moved[0] |= cfg.rater == "service" and pref.labels_used > before
             if metrics is None and pref.waiting:
                 waiting_said[0] = time.monotonic()
+                then = (
+                    "nothing moves until they are (wait_for_rounds)"
+                    if cfg.wait_for_rounds
+                    else "training goes on while they are judged"
+                )
                 bar.announce(
                     f"preference round {pref.rounds + 1}: asked {len(pref.pending)} pairs "
                     f"({pref.labels_used}/{cfg.labels} labels), each for "
-                    f"{cfg.raters_per_pair} rater{'s' * (cfg.raters_per_pair != 1)}; training "
-                    f"goes on while they are judged"
+                    f"{cfg.raters_per_pair} rater{'s' * (cfg.raters_per_pair != 1)}; {then}"
                 )
         if explored and pref.phase != "explore":
             bar.announce(
@@ -544,7 +560,7 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         if metrics is None and pref.waiting and time.monotonic() - waiting_said[0] >= 60:
             waiting_said[0] = time.monotonic()
             problem = f" (the service: {pref.service_error})" if pref.service_error else ""
-            bar.announce(pref.waiting_line() + problem)
+            bar.announce(pref.waiting_line(training=not cfg.wait_for_rounds) + problem)
         if metrics is None:
             return
         logger.log_dict(metrics, loop.global_step)
@@ -573,6 +589,16 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
         path = checkpoint(quiet=True)
         raise TrainingInterrupted(stop.signum, path)
 
+    def wait_for_round() -> None:
+        """``wait_for_rounds``: poll until the pending round closes; nothing else moves, so
+        a signal checkpoints the state of the end of the last step."""
+        assert pref is not None
+        while pref.waiting:
+            if stop.signum is not None:
+                stop_here()
+            time.sleep(cfg.poll_every)
+            preference_round()
+
     announced_training = False
     try:
         if stop.signum is not None:  # a signal while the demonstrations were generated
@@ -584,6 +610,8 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                 f"SAC updates from transition {cfg.learning_starts}"
             )
         while loop.episodes_done < cfg.episodes:
+            if pref is not None and pref.waiting and cfg.wait_for_rounds:
+                wait_for_round()  # closes at the start of the step after the one asking it
             if not announced_training and loop.global_step >= cfg.initial_random_steps:
                 announced_training = True
                 bar.announce(
@@ -712,6 +740,13 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
                     success=float(np.mean(loop.recent_success)),
                     eval_success=None if last_eval is None else last_eval["success_rate"],
                 )
+            if round_moved[0]:
+                # the service holds what this step asked (or the judgements it closed a
+                # round with): a run resumed after a kill -9 goes on from here, so what it
+                # publishes next is what the killed one would have (module docstring)
+                round_moved[0] = False
+                if last_checkpoint_step[0] != loop.global_step:
+                    checkpoint()
             if stop.signum is not None:
                 stop_here()
             if (
@@ -721,7 +756,13 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             ):
                 checkpoint()
 
-        if pref is not None and pref.waiting and cfg.end_wait > 0:
+        if pref is not None and pref.waiting and cfg.wait_for_rounds:
+            bar.announce(
+                "episodes done; waiting for the round still out (wait_for_rounds): "
+                + pref.waiting_line(training=False)
+            )
+            wait_for_round()
+        elif pref is not None and pref.waiting and cfg.end_wait > 0:
             # the episodes are done but pairs are out: give their raters end_wait seconds
             bar.announce(
                 f"episodes done; waiting up to {cfg.end_wait:g} s for the round still out: "

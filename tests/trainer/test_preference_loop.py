@@ -244,6 +244,8 @@ def test_a_snapshot_is_the_policy_of_the_last_step_within_its_milestone(tmp_path
         ({"algo": "fapl", "segment_length": 1}, "segment_length"),
         ({"algo": "fapl", "selection": "best"}, "selection"),
         ({"algo": "fapl", "rater": "people"}, "rater"),
+        ({"algo": "fapl", "wait_for_rounds": True}, "wait_for_rounds"),  # synthetic: at once
+        ({"algo": "fapl", "wait_for_rounds": 1}, "wait_for_rounds"),
         ({"algo": "fapl", "rater_beta": 0.0}, "rater_beta"),
         ({"algo": "fapl", "rater_gamma": 1.5}, "rater_gamma"),
         ({"algo": "fapl", "rater_mistake": -0.1}, "rater_mistake"),
@@ -300,6 +302,9 @@ def test_fapl_train_help_shows_every_preference_option_with_its_default(capsys):
         value = getattr(defaults, f.name)
         if value is None:  # --service-url etc.: nothing to show
             continue
+        if isinstance(value, bool):  # --wait-for-rounds: a switch, its wording shown
+            assert re.search(rf"{option(f)} [^(]*\({flag_of(f).default}\)", section), option(f)
+            continue
         found = re.search(rf"{option(f)} [A-Z_]+ [^(]*\(([^)]*)\)", section)
         assert found, option(f)
         shown = found.group(1)
@@ -324,3 +329,7 @@ def test_the_cli_builds_a_fapl_config():
         2.0,
         False,
     )
+    service = ["--rater", "service", "--service-url", "http://127.0.0.1:8000"]
+    service += ["--service-run", "3", "--service-store", "store", "--wait-for-rounds"]
+    cfg, _ = build_config(parser.parse_args(["train", "--algo", "fapl", *service]))
+    assert cfg.wait_for_rounds is True and cfg.rater == "service"

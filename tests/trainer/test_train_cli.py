@@ -132,11 +132,13 @@ def test_every_flag_shows_its_dataclass_default_and_parses_it_back(capsys):
         action = by_dest[f.name]
         assert action.option_strings == [option(f)], f.name
         assert action.default is None, f.name  # unset: the config's (or the saved run's) value
-        if isinstance(default, bool):
-            assert default is True and option(f) == "--no-" + f.name.replace("_", "-")
-            assert build_config(parser.parse_args([option(f)]))[0] == dataclasses.replace(
-                defaults, **{f.name: False}
-            )
+        if isinstance(default, bool):  # a switch: --no-X turns off what is on by default
+            assert option(f) == ("--no-" if default else "--") + f.name.replace("_", "-")
+            assert getattr(parser.parse_args([option(f)]), f.name) is not default, f.name
+            if default:  # (--wait-for-rounds needs --rater service: its test is its own)
+                assert build_config(parser.parse_args([option(f)]))[0] == dataclasses.replace(
+                    defaults, **{f.name: False}
+                )
             continue
         if fl.default is not None:  # a default the config resolves (--episodes) is described
             assert default_of(f) is None and f"({fl.default})" in action.help, f.name

@@ -550,6 +550,8 @@ class PreferenceReward:
         self.pending = {k: (a, bb) for k, a, bb in queries}
         self.asked_at = time.time()
         self._last_poll = -np.inf
+        if self.cfg.wait_for_rounds and not isinstance(self.source, SyntheticSource):
+            return None  # the training loop waits for it from its next step on
         return self.collect(buffers, global_step, wall_seconds)
 
     def _publish(self, segments: Sequence[PoolSegment]) -> None:
