@@ -150,6 +150,7 @@ class _Killed(BaseException):
     """The training process dies here (nothing in the loop catches it)."""
 
 
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # not a database matter
 def test_a_round_published_after_the_last_checkpoint_is_asked_again_as_it_was(
     service, tmp_path, monkeypatch
 ):
