@@ -91,6 +91,12 @@ services:
     depends_on:
       server:
         condition: service_healthy
+    healthcheck:
+      # The UI's page answers (viser's HTTP server; the scene itself comes over its websocket)
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
     restart: unless-stopped
 
   # A trainer worker: claims queued jobs through the API (an operator token, never the

@@ -97,6 +97,8 @@ def test_ui_is_fapl_web_against_the_server(compose):
     assert args.api == f"http://server:{server['ports'][0].rsplit(':', 1)[1]}"
     assert int(ui["ports"][0].rsplit(":", 1)[1]) == args.port
     assert ui["depends_on"]["server"]["condition"] == "service_healthy"
+    # its healthcheck asks the UI's own page, on the port it serves
+    assert f"http://127.0.0.1:{args.port}/" in " ".join(ui["healthcheck"]["test"])
 
 
 def test_trainer_is_a_worker_behind_a_profile_with_a_shared_runs_volume(compose):
