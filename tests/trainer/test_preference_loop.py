@@ -151,17 +151,9 @@ def _same_tensors(a, b) -> bool:
 MILESTONES = (5, 10, 25, 30)
 
 
-def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
-    whole = train(tiny(tmp_path, "whole", "fapl", snapshot_labels=MILESTONES))
-    first = train(tiny(tmp_path, "split", "fapl", episodes=7, snapshot_labels=MILESTONES))
-    assert first.episodes < whole.episodes
-    mid = _reward(tmp_path / "split")
-    assert mid.phase == "learn" and 0 < mid.labels_used < 30  # stopped between rounds
-    assert any(mid.recorder.steps)  # with episodes in progress
-    paths = {m: snapshot_path(tmp_path / "split", m) for m in MILESTONES}
-    taken_before = {m: p.stat().st_mtime_ns for m, p in paths.items() if p.exists()}
-    assert 0 < len(taken_before) < len(MILESTONES)  # some taken before the stop, some after
-    rest = train(tiny(tmp_path, "split", "fapl", snapshot_labels=MILESTONES), resume=True)
+def _same_run(tmp_path, whole, rest) -> tuple[PreferenceReward, PreferenceReward]:
+    """Assert run directories ``whole`` and ``split`` (resumed: ``rest``) hold the same run:
+    counts, agent, buffers, rows and reward model; their preference states."""
     assert (rest.episodes, rest.global_step, rest.num_updates) == (
         whole.episodes,
         whole.global_step,
@@ -173,6 +165,21 @@ def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
     a, b = _reward(tmp_path / "whole"), _reward(tmp_path / "split")
     for k, v in a.model.state_dict().items():
         assert torch.equal(v, b.model.state_dict()[k]), k
+    return a, b
+
+
+def test_fapl_resume_equals_the_uninterrupted_run(tmp_path):
+    whole = train(tiny(tmp_path, "whole", "fapl", snapshot_labels=MILESTONES))
+    first = train(tiny(tmp_path, "split", "fapl", episodes=7, snapshot_labels=MILESTONES))
+    assert first.episodes < whole.episodes
+    mid = _reward(tmp_path / "split")
+    assert mid.phase == "learn" and 0 < mid.labels_used < 30  # stopped between rounds
+    assert any(mid.recorder.steps)  # with episodes in progress
+    paths = {m: snapshot_path(tmp_path / "split", m) for m in MILESTONES}
+    taken_before = {m: p.stat().st_mtime_ns for m, p in paths.items() if p.exists()}
+    assert 0 < len(taken_before) < len(MILESTONES)  # some taken before the stop, some after
+    rest = train(tiny(tmp_path, "split", "fapl", snapshot_labels=MILESTONES), resume=True)
+    a, b = _same_run(tmp_path, whole, rest)
     assert a.judgements == b.judgements and a.pairs == b.pairs
     # the snapshots: taken once each (not again on resume), the same as the whole run's
     for m, mtime in taken_before.items():
@@ -193,17 +200,7 @@ def test_apl_resume_equals_the_uninterrupted_run(tmp_path):
     mid = _reward(tmp_path / "split")
     assert mid.fitted and 0 < mid.labels_used < 30  # stopped between rounds, after a fit
     rest = train(tiny(tmp_path, "split", "apl"), resume=True)
-    assert (rest.episodes, rest.global_step, rest.num_updates) == (
-        whole.episodes,
-        whole.global_step,
-        whole.num_updates,
-    )
-    assert_same_state(whole.agent, rest.agent)
-    same_buffers(tmp_path / "whole", tmp_path / "split")
-    assert reproducible_rows(tmp_path / "whole") == reproducible_rows(tmp_path / "split")
-    a, b = _reward(tmp_path / "whole"), _reward(tmp_path / "split")
-    for k, v in a.model.state_dict().items():
-        assert torch.equal(v, b.model.state_dict()[k]), k
+    a, b = _same_run(tmp_path, whole, rest)
     assert a.judgements == b.judgements and a.pairs == b.pairs and a.prefs == b.prefs
     # the relabel share counts the first process's wall time too
     assert b.wall_before > mid.wall_before > 0
