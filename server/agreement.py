@@ -50,8 +50,10 @@ the mean absolute difference from it. Each is ``None`` when there is nothing to 
 Per-pair agreement (``pair_summary``): the fraction of the unit's rater *pairs* that gave
 the same label, ``sum_c n_c (n_c - 1) / (m (m - 1))``; ``None`` with fewer than two values.
 
-Everything here is a pure function over plain rows ``(unit, rater, value)``; the one
-function that reads the database is :func:`agreement_from_db`.
+Everything here is a pure function over plain rows ``(unit, rater, value)``; the functions
+that read the database are :func:`agreement_from_db` and :func:`gold_scores_from_db` (the
+gold scores alone, one ``GROUP BY``: what a trainer weighting its raters by their
+reliability asks for at every round).
 """
 
 from __future__ import annotations
@@ -78,6 +80,8 @@ __all__ = [
     "rater_agreement",
     "agreement_report",
     "agreement_from_db",
+    "GoldScore",
+    "gold_scores_from_db",
     "AgreementAccumulator",
     "CoincidenceAccumulator",
 ]
@@ -600,3 +604,48 @@ def agreement_from_db(
         if per:
             acc.add_unit(per, gold)
     return acc.report(metric)
+
+
+@dataclass(frozen=True)
+class GoldScore:
+    """One rater's gold judgements: ``n_gold`` of them, ``gold_agreement`` the fraction equal
+    to the gold answer, ``gold_mean_abs_diff`` the mean ``|preference - gold|`` (the gold
+    fields of :class:`RaterAgreement`, read on their own)."""
+
+    rater: int
+    n_gold: int
+    gold_agreement: float
+    gold_mean_abs_diff: float
+
+
+def gold_scores_from_db(session: Any, *, as_of_judgement_id: int | None = None) -> list[GoldScore]:
+    """Every rater's :class:`GoldScore` over the judgements of gold queries (of any run) with
+    id <= ``as_of_judgement_id`` (None: all), ordered by rater id; raters without a gold
+    judgement are left out. ``session``: a SQLAlchemy session of the service's database.
+
+    Ids are committed in increasing order, so the scores as of an id a reader has seen never
+    change afterwards: a trainer asking as of its cursor gets the same answer when it asks
+    again after a resume.
+    """
+    from sqlalchemy import case, func, select
+
+    from server.db.models import Judgement, Query
+
+    stmt = (
+        select(
+            Judgement.rater_id,
+            func.count(),
+            func.sum(case((Judgement.preference == Query.gold_preference, 1), else_=0)),
+            func.sum(func.abs(Judgement.preference - Query.gold_preference)),
+        )
+        .join(Query, Query.id == Judgement.query_id)
+        .where(Query.is_gold.is_(True))
+        .group_by(Judgement.rater_id)
+        .order_by(Judgement.rater_id)
+    )
+    if as_of_judgement_id is not None:
+        stmt = stmt.where(Judgement.id <= as_of_judgement_id)
+    return [
+        GoldScore(int(rater), int(n), int(same) / int(n), float(diff) / int(n))
+        for rater, n, same, diff in session.execute(stmt)
+    ]

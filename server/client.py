@@ -63,6 +63,7 @@ __all__ = [
     "Rater",
     "RaterCreated",
     "RaterAgreement",
+    "RaterGold",
     "StoredDemonstration",
     "MetricPoint",
     "label_for",
@@ -316,6 +317,16 @@ class RaterAgreement:
     consensus_agreement: float | None
     gold_agreement: float | None
     n_gold: int
+
+
+@dataclass(frozen=True)
+class RaterGold:
+    """A rater's agreement with the gold pairs (``GET /gold-agreement``)."""
+
+    rater_id: int
+    n_gold: int
+    gold_agreement: float
+    gold_mean_abs_diff: float
 
 
 @dataclass(frozen=True)
@@ -609,6 +620,12 @@ class ApiClient:
         params = {"after": after, "limit": limit, "run_id": run_id}
         d = self._json("GET", "/judgements", params=params)
         return d["judgements"], d["next_cursor"]
+
+    def gold_agreement(self, as_of: int | None = None) -> tuple[list[RaterGold], int]:
+        """Each rater's agreement with the gold pairs over the judgements with id <=
+        ``as_of`` (None: the newest), and the id it was counted as of."""
+        d = self._json("GET", "/gold-agreement", params={"as_of": as_of})
+        return [RaterGold(**r) for r in d["raters"]], d["as_of_judgement_id"]
 
     def report_metrics(self, run_id: int, points: Iterable[tuple[int, str, float]]) -> int:
         """Add learning-curve points ``(step, name, value)`` to a run; returns the count."""

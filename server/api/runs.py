@@ -1,11 +1,15 @@
 """Routes for runs (operator role; the trainer is their client): register segments and
-queries in bulk, read judgements after a cursor, claim jobs and report a run's status."""
+queries in bulk, read judgements after a cursor and the raters' agreement with gold pairs,
+claim jobs and report a run's status."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
 
 from server import jobs, registry
+from server.agreement import gold_scores_from_db
 from server.api import convert, respond, schemas
 from server.api.deps import (
     Ctx,
@@ -18,7 +22,7 @@ from server.api.deps import (
     links,
 )
 from server.api.errors import ERROR_RESPONSES
-from server.judgements import read_after
+from server.judgements import max_id, read_after
 
 router = APIRouter(tags=["runs"], responses=ERROR_RESPONSES, route_class=StrictRoute)
 
@@ -112,6 +116,37 @@ def judgements(
     return schemas.JudgementPage(
         judgements=[convert.judgement_record(r) for r in rows],
         next_cursor=rows[-1].id if rows else after,
+    )
+
+
+@router.get("/gold-agreement", response_model=schemas.GoldAgreementOut)
+def gold_agreement(
+    user: OperatorUser,
+    ctx: Ctx,
+    as_of: Annotated[
+        int | None,
+        Query(ge=0, le=schemas.INT32_MAX, description="count judgements with id <= this"),
+        schemas.Digits,
+    ] = None,
+):
+    """Each rater's agreement with the gold pairs (of every run), over the judgements with
+    id <= ``as_of`` (default: the newest). Raters are named by id, as in the judgements;
+    those without a gold judgement are left out. As of a cursor the answer never changes."""
+    with ctx.db.read() as session:
+        if as_of is None:
+            as_of = max_id(session)
+        scores = gold_scores_from_db(session, as_of_judgement_id=as_of)
+    return schemas.GoldAgreementOut(
+        as_of_judgement_id=as_of,
+        raters=[
+            schemas.GoldRaterOut(
+                rater_id=g.rater,
+                n_gold=g.n_gold,
+                gold_agreement=g.gold_agreement,
+                gold_mean_abs_diff=g.gold_mean_abs_diff,
+            )
+            for g in scores
+        ],
     )
 
 

@@ -273,6 +273,18 @@ class JudgementPage(BaseModel):
     next_cursor: int = Field(description="pass as ?after= to get the judgements after these")
 
 
+class GoldRaterOut(BaseModel):
+    rater_id: int
+    n_gold: int = Field(description="the rater's judgements on gold pairs")
+    gold_agreement: float = Field(description="fraction equal to the gold answer")
+    gold_mean_abs_diff: float = Field(description="mean |preference - gold answer|")
+
+
+class GoldAgreementOut(BaseModel):
+    as_of_judgement_id: int = Field(description="judgements with id <= this were counted")
+    raters: list[GoldRaterOut] = Field(description="raters with a gold judgement, by id")
+
+
 class RunStatusOut(BaseModel):
     id: int
     kind: str

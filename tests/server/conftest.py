@@ -523,6 +523,7 @@ def read_every_route(api: Api) -> int:
     paths += [f"{V}/queries/{i}" for i in queries]
     paths += [f"{V}/judgements?after=0&limit=10000", f"{V}/audit?after=0&limit=1000"]
     paths += [f"{V}/judgements?run_id={i}" for i in runs]
+    paths += [f"{V}/gold-agreement", f"{V}/gold-agreement?as_of=0"]
     paths += [f"{V}/admin/agreement?metric={m}" for m in ("interval", "nominal", "ordinal")]
     paths += [
         f"{V}/admin/export?table={t}&format={f}"

@@ -234,7 +234,7 @@ def test_agreement_from_db_matches_pure_report(database):
     report equals the pure one over the same rows, with and without gold, and as of a cursor."""
     import numpy as np
 
-    from server.agreement import agreement_from_db
+    from server.agreement import GoldScore, agreement_from_db, gold_scores_from_db
     from server.auth import create_rater
     from server.db.models import Judgement, Query, Segment
 
@@ -308,5 +308,24 @@ def test_agreement_from_db_matches_pure_report(database):
         cut = sorted(s.scalars(select(Judgement.id)))[9]
     early = agreement_from_db(database, as_of_judgement_id=cut)
     assert early.n_judgements == 10
+
+    # the gold scores on their own (GET /gold-agreement): the report's gold fields
+    with database.read() as s:
+        from sqlalchemy import func, select
+
+        first_gold = s.scalar(select(func.max(Judgement.id)).where(Judgement.query_id == qids[3]))
+    n_gold = {}
+    for as_of in (None, first_gold):
+        report = agreement_from_db(database, as_of_judgement_id=as_of)
+        with database.read() as s:
+            scores = gold_scores_from_db(s, as_of_judgement_id=as_of)
+        want = [
+            GoldScore(r.rater, r.n_gold, r.gold_agreement, r.gold_mean_abs_diff)
+            for r in sorted(report.raters, key=lambda r: r.rater)
+            if r.n_gold
+        ]
+        assert scores == want and want
+        n_gold[as_of] = sum(g.n_gold for g in scores)
+    assert 0 < n_gold[first_gold] < n_gold[None]  # gold query 3's judgements, not 7's
     with pytest.raises(ValueError, match="batch_size"):
         agreement_from_db(database, batch_size=0)

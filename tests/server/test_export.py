@@ -454,3 +454,24 @@ def test_admin_agreement_route(ds, admin_api):
     ).json()
     want = agreement_report([x for x in rows if x[0] not in gold], metric="nominal")
     assert no_gold["alpha"] == pytest.approx(want.alpha.alpha) and no_gold["n_gold_units"] == 0
+
+
+def test_operators_read_each_raters_gold_agreement(ds, admin_api):
+    """``GET /gold-agreement`` (operators: a trainer weighting raters by reliability) is the
+    admin report's gold fields by rater id, as of a judgement id."""
+    client, admin, operator = admin_api
+    report = client.get("/api/v1/admin/agreement", headers=auth(admin)).json()
+    r = client.get("/api/v1/gold-agreement", headers=auth(operator))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["as_of_judgement_id"] == report["as_of_judgement_id"] == ds.judgements[-1]["id"]
+    fields = ("rater_id", "n_gold", "gold_agreement", "gold_mean_abs_diff")
+    want = [{k: x[k] for k in fields} for x in report["raters"] if x["n_gold"]]
+    assert body["raters"] == sorted(want, key=lambda x: x["rater_id"]) and want
+    gold_ids = [j["id"] for j in ds.judgements if j["is_gold"]]
+    before = client.get(
+        f"/api/v1/gold-agreement?as_of={gold_ids[0] - 1}", headers=auth(operator)
+    ).json()
+    assert before == {"as_of_judgement_id": gold_ids[0] - 1, "raters": []}
+    rater = ds.raters["ann"][1]
+    assert client.get("/api/v1/gold-agreement", headers=auth(rater)).status_code == 403
