@@ -24,7 +24,15 @@ from trainer.expert import ExpertConfig
 from trainer.flags import HYBRID, OUTPUT, PREFERENCE, REPLAY, RUN, default_of, flag, sizes
 from trainer.sac_config import SACConfig
 
-__all__ = ["REWARDS", "ALGOS", "SELECTIONS", "RATERS", "RESUMABLE_FIELDS", "TrainConfig"]
+__all__ = [
+    "REWARDS",
+    "ALGOS",
+    "SELECTIONS",
+    "RATERS",
+    "RATER_WEIGHTS",
+    "RESUMABLE_FIELDS",
+    "TrainConfig",
+]
 
 #: ``--reward`` choices: the env's Eq. 1, the k-NN state entropy alone (Algorithm 1), or
 #: the reward learnt from preferences (``algo`` "fapl" / "apl" only, and always theirs).
@@ -44,6 +52,8 @@ ENTROPY_ENDS = ("bootstrap", "terminal")
 #: the labelling service -- people, or ``fapl rate`` -- through its HTTP API
 #: (trainer.preference.service).
 RATERS = ("synthetic", "service")
+#: ``--rater-weights`` choices: how a pair's judgements make its label (rater "service").
+RATER_WEIGHTS = ("equal", "gold")
 #: Fields that may differ between a checkpoint and the run resuming it: the length of the
 #: run, and what only decides when checkpoints are written and what is displayed (neither
 #: changes the trajectory or the metrics).
@@ -251,6 +261,17 @@ class TrainConfig:
         metadata=flag("--rater service: judgements each pair needs, averaged", PREFERENCE),
     )
     """rater "service": judgements each pair needs (K raters; averaged)."""
+    rater_weights: str = field(
+        default="equal",
+        metadata=flag(
+            "--rater service: a pair's judgements averaged with equal | gold weights", PREFERENCE
+        ),
+    )
+    """rater "service": how a pair's judgements make its label: "equal" (their mean) or
+    "gold" (their mean weighted by each rater's reliability on the service's gold pairs,
+    ``(agreements + 1) / (gold judgements + 2)`` with agreement ``1 - |preference - gold|``,
+    0.5 for a rater without one; read as of the run's cursor whenever a round closes, and
+    every label so far is weighted anew)."""
     round_timeout: float = field(
         default=600.0,
         metadata=flag(
@@ -439,6 +460,7 @@ class TrainConfig:
             ("preset", PRESETS),
             ("selection", SELECTIONS),
             ("rater", RATERS),
+            ("rater_weights", RATER_WEIGHTS),
             ("reward_inputs", REWARD_INPUTS),
             ("reward_output", REWARD_OUTPUTS),
             ("entropy_ends", ENTROPY_ENDS),
@@ -533,6 +555,11 @@ class TrainConfig:
                         f"TrainConfig.{name} is for rater 'service' only, got {getattr(self, name)!r} "
                         f"with rater {self.rater!r}"
                     )
+            if self.rater_weights != "equal":
+                raise ValueError(
+                    f"TrainConfig.rater_weights {self.rater_weights!r} is for rater 'service' "
+                    f"only (the gold pairs are the service's), got rater {self.rater!r}"
+                )
         for name, ok, expected in (
             ("rater_beta", lambda v: v > 0, "a number > 0 (inf: deterministic)"),
             ("rater_gamma", lambda v: 0 < v <= 1, "a number in (0, 1]"),

@@ -568,6 +568,11 @@ def _train(cfg: TrainConfig, resume: bool, stop: _StopRequest) -> TrainResult:
             f"preference round {pref.rounds}: {pref.labels_used}/{cfg.labels} labels, "
             f"{len(pref.prefs)} pairs labelled"
         )
+        if pref.weights is not None:
+            shown = sorted(pref.weights.items(), key=lambda rw: (len(rw[0]), rw[0]))
+            line += "; gold-pair weights " + ", ".join(
+                [f"rater {r} {w:.2f}" for r, w in shown[:8]] + ["…"] * (len(shown) > 8)
+            )
         if "charts/pref_fit_s" in metrics:
             line += (
                 f"; fit {metrics['charts/pref_fit_s']:.1f} s (epoch "

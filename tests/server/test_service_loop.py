@@ -8,7 +8,8 @@ resumes it from the checkpoint the orphaned child wrote. Checked on both databas
 judgement the trainer used is the service's, once, in id order (none skipped or used twice
 across the takeover); each label is what the raters' deterministic answer on the published
 (replayable) segments is; the run finishes ``done``; nothing is left open for raters when
-it ends."""
+it ends. Then the same with ``rater_weights="gold"`` and one rater always wrong: the labels
+follow the rater the gold pairs show reliable."""
 
 from __future__ import annotations
 
@@ -17,53 +18,14 @@ import subprocess
 import sys
 import time
 
+import httpx
 import numpy as np
 import pytest
 from conftest import REPO
+from loop_checks import TINY_FAPL, answer, check_labels_are_the_answers, finished_state, fov_of
 from test_worker import V, wait_for, worker
 
 from fapl.process import default_sigint
-from server.store import SegmentStore
-from trainer.checkpoint import load_checkpoint
-from trainer.config import TrainConfig
-from trainer.preference.score import step_scores
-
-TINY_FAPL = {
-    "humans": 2,
-    "episodes": 9,
-    "num_envs": 2,
-    "demos": 2,
-    "exploration_episodes": 3,
-    "temporary_episodes": 1,
-    "learning_starts": 64,
-    "buffer_capacity": 5_000,
-    "batch_size": 32,
-    "updates_per_step": 0.25,
-    "eval_every": 0,
-    "tensorboard": False,
-    "progress_every": 0,
-    "sac": {"hidden_sizes": [32, 32]},
-    "labels": 8,
-    "labels_per_round": 4,
-    "round_every": 60,
-    "segment_length": 10,
-    "reward_hidden": 16,
-    "reward_epochs": 5,
-    "heldout_segments": 0,
-    "rater": "service",
-    "raters_per_pair": 2,
-    "poll_every": 0.2,
-}
-
-
-def _run_judgements(c, run_id):
-    out, cursor = [], 0
-    while True:
-        page = c.get(f"{V}/judgements", params={"after": cursor, "run_id": run_id}).json()
-        out += page["judgements"]
-        if not page["judgements"]:
-            return out
-        cursor = page["next_cursor"]
 
 
 @pytest.mark.parametrize(
@@ -110,54 +72,105 @@ def test_a_fapl_job_learns_from_the_services_raters(service, tmp_path):
     assert "pairs labelled" in log.split("resumed", 1)[1], log  # the round it was killed in
     assert "asked 4 pairs" in log, log
 
-    run_dir = runs / f"job-{job['id']}"
-    ckpt = load_checkpoint(run_dir)
-    cfg = TrainConfig.from_saved(ckpt.config)
-    assert cfg.service_run == job["id"] and cfg.rater == "service"
-    state = ckpt.state["reward"]
-    used = state["judgements"]
-    stored = _run_judgements(c, job["id"])
-    assert stored, (out, rated)
-    assert state["rounds"] >= 1 and state["labels_used"] >= 4
-    labelled = state["labelled"]
-    assert labelled and state["pending"] == {}
-    # every judgement the trainer read is the service's, once, in id order
-    ids = [j["id"] for j in used]
-    assert ids == sorted(set(ids)) and set(ids) <= {j["id"] for j in stored}
-    cursor = state["source"]["cursor"]
-    assert set(ids) == {j["id"] for j in stored if j["id"] <= cursor}  # none skipped
-    # after its last poll only its final round's pairs can still have been judged
-    final_round = {int(q) for q, key in state["source"]["keys"].items() if key not in labelled}
-    assert {j["query_id"] for j in stored if j["id"] > cursor} <= final_round
-
+    # every judgement the trainer read is the service's, once, in id order, none skipped;
     # each label is the mean of the two raters' answers on the published segments, which
-    # replay from the store exactly (two deterministic raters: the same answer each)
-    keys = {v: k for k, v in state["source"]["keys"].items()}
-    by_query = {}
-    for j in stored:
-        by_query.setdefault(j["query_id"], []).append(j)
-    segments = SegmentStore(store_dir)
-    for key, index in labelled.items():
-        votes = by_query[int(keys[key])]
-        assert len(votes) == 2 and len({v["rater_id"] for v in votes}) == 2
-        q = c.get(f"{V}/queries/{keys[key]}").json()
-        a, b = (
-            step_scores([r.rater_view(cfg_fov(cfg)) for r in segments.read(x).records]).sum()
-            for x in (q["segment_a"], q["segment_b"])
-        )
-        truth = 1.0 if a > b else 0.0 if a < b else 0.5
-        assert state["prefs"][index] == truth == np.mean([v["preference"] for v in votes])
-        assert q["segment_a"].startswith(f"run{job['id']}.")
-
-    # when the run ended nothing was left open for the raters
-    status = c.get(f"{V}/runs/{job['id']}/status").json()
-    assert status["queries"].get("open", 0) == 0, status
+    # replay from the store exactly (two deterministic raters: the same answer each); when
+    # the run ended nothing was left open for the raters
+    state = finished_state(c, job["id"], runs / f"job-{job['id']}")
+    assert state["labels_used"] >= 4
+    check_labels_are_the_answers(c, state, store_dir)
 
 
-def cfg_fov(cfg):
-    from envsim.scenarios import make_config
+def _rater(s, token_file, seed, *knobs):
+    return subprocess.Popen(
+        [sys.executable, "-m", "fapl", "rate", "--url", s.base_url, "--token-file",
+         str(token_file), "--synthetic", "1", "--seed", str(seed), "--poll", "0.2", *knobs],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        preexec_fn=default_sigint,
+    )  # fmt: skip
 
-    return make_config(cfg.preset).fov
+
+GOLD = 6  # gold pairs each rater judges before the job's
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # the SQL: test_agreement's
+def test_gold_weights_make_the_labels_follow_the_reliable_rater(db_url, tmp_path, served):
+    """An operator's gold pairs and a FAPL job with ``rater_weights="gold"``, judged by a
+    reliable and an always-wrong ``fapl rate`` rater (gold rate 1: each judges every gold
+    pair before the job's): the trainer weighs the wrong rater less (its gold agreement,
+    read from the service) and every label it stores is on the reliable rater's side,
+    where the plain mean would be 0.5."""
+    from server.client import ApiClient
+    from server.store import SegmentStore
+    from server.store.synthetic import random_segment
+    from trainer.preference.aggregate import reliability
+    from trainer.preference.score import step_scores
+
+    store_dir, runs = tmp_path / "store", tmp_path / "runs"
+    with (
+        served(db_url, tmp_path, "--gold-rate", "1") as s,
+        httpx.Client(
+            base_url=s.base_url, headers={"Authorization": f"Bearer {s.admin_token}"}, timeout=30
+        ) as c,
+    ):
+        token_file = tmp_path / "token"
+        token_file.write_text(s.admin_token)
+        api = ApiClient(s.base_url, s.admin_token)
+        rng = np.random.default_rng(3)
+        gold = []
+        while len(gold) < GOLD:
+            a, b = (random_segment(rng, length=10, n_humans=2, episode=len(gold)) for _ in "ab")
+            ra, rb = (step_scores([r.rater_view() for r in x.records]).sum() for x in (a, b))
+            if ra != rb:
+                gold.append((a, b, 1.0 if ra > rb else 0.0))
+        segments = [x for a, b, _ in gold for x in (a, b)]
+        api.register_stored(segments, SegmentStore(store_dir).write_segments(segments).name)
+        api.register_queries(
+            [
+                {"segment_a": a.segment_id, "segment_b": b.segment_id,
+                 "required_judgements": 2, "is_gold": True, "gold_preference": g}
+                for a, b, g in gold
+            ]
+        )  # fmt: skip
+        config = {
+            **TINY_FAPL, "episodes": 5, "labels": 4, "end_wait": 60, "rater_weights": "gold",
+        }  # fmt: skip
+        job = api.create_job("fapl", config)
+        raters = [_rater(s, token_file, 1), _rater(s, token_file, 2, "--mistake", "1")]
+        try:
+            proc = worker(s.base_url, token_file, runs, "--store", str(store_dir), "--once")
+            out, _ = proc.communicate(timeout=300)
+            scores, _ = api.gold_agreement()
+        finally:
+            for r in raters:
+                r.send_signal(signal.SIGINT)
+            rated = [r.communicate(timeout=60)[0] for r in raters]
+            api.close()
+        done = c.get(f"{V}/jobs/{job.id}").json()
+        log = (runs / f"job-{job.id}" / "train.log").read_text()
+        assert done["status"] == "done", f"{done}\n{out}\n{log}\n{rated}"
+        ids = {r["name"]: r["id"] for r in c.get(f"{V}/raters").json()}
+        good, bad = str(ids["synthetic-1-0"]), str(ids["synthetic-2-0"])
+        assert {str(g.rater_id): g.n_gold for g in scores} == {good: GOLD, bad: GOLD}
+        state = finished_state(c, job.id, runs / f"job-{job.id}")
+        queries = {qid: c.get(f"{V}/queries/{qid}").json() for qid in state["query_of"].values()}
+    assert state["weights"] == {good: reliability(GOLD, 0.0), bad: reliability(GOLD, 1.0)}
+    assert state["weights"][bad] < 0.5 < state["weights"][good]
+    assert "gold-pair weights" in log, log
+    fov = fov_of(state["config"])
+    votes = {}
+    for j in state["stored"]:
+        votes.setdefault(j["query_id"], {})[str(j["rater_id"])] = j["preference"]
+    assert len(state["labelled"]) == 4
+    for key, index in state["labelled"].items():
+        qid = state["query_of"][key]
+        truth = answer(queries[qid], store_dir, fov)
+        vote = votes[qid]
+        assert vote[good] == truth and vote[bad] == (1.0 - truth)  # wrong unless a tie
+        w = state["weights"]
+        label = (w[good] * vote[good] + w[bad] * vote[bad]) / (w[good] + w[bad])
+        assert state["prefs"][index] == pytest.approx(label)
+        assert (state["prefs"][index] > 0.5) == (truth > 0.5), (key, truth)  # not the mean
 
 
 @pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)  # not a database matter

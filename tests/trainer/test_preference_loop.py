@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -243,6 +244,8 @@ def test_a_snapshot_is_the_policy_of_the_last_step_within_its_milestone(tmp_path
         ({"algo": "fapl", "rater": "people"}, "rater"),
         ({"algo": "fapl", "wait_for_rounds": True}, "wait_for_rounds"),  # synthetic: at once
         ({"algo": "fapl", "wait_for_rounds": 1}, "wait_for_rounds"),
+        ({"algo": "fapl", "rater_weights": "votes"}, "rater_weights"),
+        ({"algo": "fapl", "rater_weights": "gold"}, "rater_weights"),  # synthetic: no gold
         ({"algo": "fapl", "rater_beta": 0.0}, "rater_beta"),
         ({"algo": "fapl", "rater_gamma": 1.5}, "rater_gamma"),
         ({"algo": "fapl", "rater_mistake": -0.1}, "rater_mistake"),
@@ -330,3 +333,122 @@ def test_the_cli_builds_a_fapl_config():
     service += ["--service-run", "3", "--service-store", "store", "--wait-for-rounds"]
     cfg, _ = build_config(parser.parse_args(["train", "--algo", "fapl", *service]))
     assert cfg.wait_for_rounds is True and cfg.rater == "service"
+
+
+# ------------------------------------------------------------- gold-weighted aggregation
+class _Service:
+    """What the loop asks of the labelling service's source, without a service: the
+    judgements the next poll returns and the raters' gold reliability (or a failure)."""
+
+    def __init__(self):
+        self.new, self.gold, self.down, self.asked = [], {}, False, 0
+
+    def poll(self):
+        out, self.new = self.new, []
+        return out
+
+    def reliability(self):
+        from server.client import ApiUnreachable
+
+        self.asked += 1
+        if self.down:
+            raise ApiUnreachable("GET /gold-agreement: connection refused")
+        return dict(self.gold)
+
+    def withdraw(self, keys):
+        return 0
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+def _service_reward(tmp_path, monkeypatch, weights):
+    from trainer.obs import ObsSpec
+    from trainer.preference.loop import PoolSegment
+    from trainer.preference.segments import input_width
+
+    monkeypatch.setenv("FAPL_TOKEN", "fapl_test")
+    (tmp_path / "store").mkdir(exist_ok=True)
+    cfg = tiny(
+        tmp_path, "run", "apl", rater="service", service_url="http://127.0.0.1:9",
+        service_run=1, service_store=str(tmp_path / "store"), raters_per_pair=2,
+        rater_weights=weights, poll_every=0.0, heldout_segments=0, reward_epochs=2,
+    )  # fmt: skip
+    spec = ObsSpec(cfg.humans)
+    reward = PreferenceReward(cfg, spec, math.pi / 2)
+    reward.source = _Service()
+    rng = np.random.default_rng(0)
+    width = input_width(cfg.reward_inputs, spec.dim) + 2
+
+    def seg(name):
+        x = rng.normal(size=(cfg.segment_length, width)).astype(np.float32)
+        return PoolSegment(name, x, np.zeros(cfg.segment_length), False)
+
+    def ask(*keys):
+        reward.pending = {k: (seg(f"{k}a"), seg(f"{k}b")) for k in keys}
+        reward.asked_at = time.time()
+
+    return reward, ask, spec
+
+
+def _buffers(spec):
+    from trainer.buffers import ReplayBuffer
+
+    return [ReplayBuffer(100, spec.dim, name="EB"), ReplayBuffer(100, spec.dim, name="B")]
+
+
+def test_gold_weights_make_the_reliable_raters_answer_the_label(tmp_path, monkeypatch):
+    from trainer.preference.source import Judgement
+
+    reward, ask, spec = _service_reward(tmp_path, monkeypatch, "gold")
+    src, buffers = reward.source, _buffers(spec)
+    src.gold = {"7": 0.9, "8": 0.1}  # rater 9 has no gold judgement: weighs NO_GOLD = 0.5
+    ask("q1", "q2")
+    src.new = [
+        Judgement(1, "q1", "7", 1.0), Judgement(2, "q1", "8", 0.0),
+        Judgement(3, "q2", "8", 1.0), Judgement(4, "q2", "9", 0.0),
+    ]  # fmt: skip
+    src.down = True  # the service cannot say: the round stays open, asked again next poll
+    assert reward.collect(buffers, 0, 1.0) is None and reward.waiting
+    assert reward.service_error and reward.prefs == []
+    src.down = False
+    assert reward.collect(buffers, 0, 1.0) is not None and not reward.waiting
+    assert reward.weights == {"7": 0.9, "8": 0.1}
+    labels = {k: reward.prefs[i] for k, i in reward.labelled.items()}
+    assert labels["q1"] == pytest.approx(0.9)  # the mean would be 0.5
+    assert labels["q2"] == pytest.approx(0.1 / 0.6)
+    # a late judgement is weighted as the rest; the next round re-weights every label
+    src.new = [Judgement(5, "q2", "7", 1.0)]
+    reward.collect(buffers, 0, 1.0)
+    assert reward.prefs[reward.labelled["q2"]] == pytest.approx(1.0 / 1.5)
+    src.gold = {"7": 0.2, "8": 0.8}  # rater 7 turned out the unreliable one
+    ask("q3")
+    src.new = [Judgement(6, "q3", "7", 0.0), Judgement(7, "q3", "8", 1.0)]
+    assert reward.collect(buffers, 0, 1.0) is not None
+    labels = {k: reward.prefs[i] for k, i in reward.labelled.items()}
+    assert labels == pytest.approx({"q1": 0.2, "q2": 1.0 / 1.5, "q3": 0.8})
+    assert reward.pairs and len(reward.prefs) == 3
+    # the weights are part of the checkpointed state
+    again, _, _ = _service_reward(tmp_path, monkeypatch, "gold")
+    again.load_state_dict(reward.state_dict())
+    assert again.weights == reward.weights and again.prefs == reward.prefs
+    src.new = [Judgement(8, "q3", "9", 1.0)]  # late: the restored weights weigh it
+    reward.collect(buffers, 0, 1.0)
+    again.source.new = [Judgement(8, "q3", "9", 1.0)]
+    again.collect(buffers, 0, 1.0)
+    assert again.prefs == reward.prefs and again.prefs[reward.labelled["q3"]] == pytest.approx(
+        (0.8 + 0.5) / 1.5
+    )
+
+
+def test_equal_weights_are_the_plain_mean_and_never_ask_for_gold(tmp_path, monkeypatch):
+    from trainer.preference.source import Judgement
+
+    reward, ask, spec = _service_reward(tmp_path, monkeypatch, "equal")
+    ask("q1")
+    reward.source.new = [Judgement(1, "q1", "7", 1.0), Judgement(2, "q1", "8", 0.0)]
+    assert reward.collect(_buffers(spec), 0, 1.0) is not None
+    assert reward.prefs == [0.5] and reward.weights is None and reward.source.asked == 0

@@ -16,8 +16,11 @@
 - **a round** (:meth:`PreferenceReward.run_round`), every ``round_every`` transitions until
   ``labels`` queries were asked: ``labels_per_round`` pairs of segments are chosen from the
   pool of recent segments (``selection``; the first round uniform), judged by the
-  judgement source (the in-process :class:`~trainer.preference.synthetic.SyntheticSource`),
-  the ensemble is refitted (warm start, :class:`~trainer.preference.learn.RewardLearner`) on
+  judgement source (the in-process :class:`~trainer.preference.synthetic.SyntheticSource`,
+  or the service's raters), a pair's label is the mean of its judgements (with
+  ``rater_weights="gold"`` weighted by each rater's reliability on the service's gold pairs,
+  read as of the source's cursor when the round closes; every label so far is then weighted
+  anew, and the weights are checkpointed), the ensemble is refitted (warm start, :class:`~trainer.preference.learn.RewardLearner`) on
   every label so far, and every row of EB and B is relabelled with the new reward
   (``ReplayBuffer.relabel``). New rows are labelled by the current model when stored.
 - **what the rater sees** (:class:`SegmentRecorder`): the buffers keep the masked
@@ -72,7 +75,7 @@ from envsim.demonstration import records_of_step
 from trainer.buffers import ReplayBatch, ReplayBuffer, Source, sample_union
 from trainer.hybrid import Destination, EntropyReward, destination
 from trainer.obs import ObsSpec
-from trainer.preference.aggregate import aggregate
+from trainer.preference.aggregate import NO_GOLD, aggregate
 from trainer.preference.learn import FitConfig, RewardLearner, inputs_reward_fn, segment_returns
 from trainer.preference.metrics import collision_auc, label_accuracy, spearman
 from trainer.preference.raters import RaterKnobs, SyntheticRater
@@ -352,6 +355,9 @@ class PreferenceReward:
         # a round chosen but not taken by the service (down): asked again as it is
         self.unasked: tuple[list[tuple[str, PoolSegment, PoolSegment]], list[float]] | None = None
         self._votes: dict[str, list[Judgement]] = {}
+        # rater -> reliability on the service's gold pairs (rater_weights "gold"; None until
+        # the first round closes, and always with "equal": the plain mean)
+        self.weights: dict[str, float] | None = None
         self._last_poll = -np.inf
         self.service_error: str | None = None  # the last failure to reach the service
         self._heldout_seed = seeds["heldout"]
@@ -607,7 +613,7 @@ class PreferenceReward:
                 continue
             self.late += 1
             if j.pair in self.labelled:  # a late judgement of a labelled pair: a new mean
-                pref = aggregate(self._votes[j.pair]).get(j.pair)
+                pref = self._label(j.pair)
                 if pref is not None:
                     self.prefs[self.labelled[j.pair]] = pref
         if not self.pending:
@@ -620,7 +626,20 @@ class PreferenceReward:
         )
         if not (complete or timed_out):
             return None
+        if cfg.rater_weights == "gold":  # the raters' reliability as of the cursor
+            try:
+                self.weights = self.source.reliability()
+            except Exception as exc:  # close at the next poll
+                if not _service_down(exc):
+                    raise
+                self.service_error = str(exc)
+                return None
         return self._close(buffers, global_step, wall_seconds)
+
+    def _label(self, key: str) -> float | None:
+        """A pair's label from its judgements so far: their mean, weighted by the raters'
+        gold reliability once there is one (a rater without a gold judgement: NO_GOLD)."""
+        return aggregate(self._votes.get(key, ()), self.weights, default=NO_GOLD).get(key)
 
     def _close(
         self, buffers: Sequence[ReplayBuffer], global_step: int, wall_seconds: float
@@ -635,8 +654,11 @@ class PreferenceReward:
             except Exception as exc:  # they stay open; late judgements count where labelled
                 if not _service_down(exc):
                     raise
+        if self.weights is not None:  # every label so far with the reliability known now
+            for key, index in self.labelled.items():
+                self.prefs[index] = self._label(key)
         for key, (a, bb) in self.pending.items():
-            pref = aggregate(self._votes.get(key, ())).get(key)
+            pref = self._label(key)
             if pref is not None:
                 self.labelled[key] = len(self.prefs)
                 self.pairs.append((self._labelled_index(a), self._labelled_index(bb)))
@@ -730,6 +752,7 @@ class PreferenceReward:
             "labelled": dict(self.labelled),
             "late": self.late,
             "unasked": self.unasked,
+            "weights": None if self.weights is None else dict(self.weights),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -760,6 +783,8 @@ class PreferenceReward:
         self.published = set(state.get("published", ()))
         self.late = int(state.get("late", 0))
         self.unasked = state.get("unasked")
+        weights = state.get("weights")
+        self.weights = None if weights is None else {str(r): float(w) for r, w in weights.items()}
         self._votes = {}
         for j in self.judgements:
             self._votes.setdefault(j.pair, []).append(j)

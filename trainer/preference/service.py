@@ -15,7 +15,10 @@ the UI and never opens its database:
   a pair's query key is ``run<id>:<pair key>``, so registering it again is a no-op;
 - :meth:`~ServiceSource.poll` reads the run's judgements after its cursor (``GET
   /judgements?after=&run_id=``), in id order, as :class:`~trainer.preference.source.Judgement`;
-- :meth:`~ServiceSource.withdraw` cancels queries that are no longer worth labelling.
+- :meth:`~ServiceSource.withdraw` cancels queries that are no longer worth labelling;
+- :meth:`~ServiceSource.reliability` reads each rater's agreement with the service's gold
+  pairs (``GET /gold-agreement``, gold queries of any run, as of the cursor) as weights for
+  :func:`trainer.preference.aggregate.aggregate`.
 
 ``state_dict`` is the cursor and the query-id -> pair-key map: a run that checkpoints it and
 resumes neither misses nor repeats a judgement, whatever the raters did meanwhile. Several
@@ -171,6 +174,20 @@ class ServiceSource:
                     continue
                 n += 1
         return n
+
+    def reliability(self, prior: float = 1.0) -> dict[str, float]:
+        """rater -> :func:`~trainer.preference.aggregate.reliability` from their judgements of
+        the service's gold pairs with id <= the cursor. As of the cursor the answer is fixed
+        (ids are committed in increasing order), so a resumed run that asks at the same
+        cursor gets the same weights. Raters without a gold judgement are not in it (weigh
+        them :data:`~trainer.preference.aggregate.NO_GOLD`)."""
+        from trainer.preference.aggregate import reliability
+
+        scores, _ = self.api.gold_agreement(as_of=self._cursor)
+        return {
+            str(g.rater_id): reliability(g.n_gold, g.gold_mean_abs_diff, prior=prior)
+            for g in scores
+        }
 
     def state_dict(self) -> dict[str, Any]:
         return {
