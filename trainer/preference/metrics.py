@@ -13,9 +13,16 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.stats import rankdata
 
 __all__ = ["spearman", "collision_auc", "label_accuracy"]
+
+
+def rankdata(a: np.ndarray) -> np.ndarray:
+    """scipy.stats.rankdata (average ranks for ties), imported when first needed: scipy.stats
+    takes seconds to import, and every preference-learning process imports this module."""
+    from scipy.stats import rankdata as ranks
+
+    return ranks(a)
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
