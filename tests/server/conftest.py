@@ -313,11 +313,20 @@ def seed_over_http(
         return tokens
 
 
-def store_pairs(api, store_dir: Path, *, pairs: int, k: int, seed: int, prefix: str = "s") -> dict:
+def store_pairs(
+    api,
+    store_dir: Path,
+    *,
+    pairs: int,
+    k: int,
+    seed: int,
+    prefix: str = "s",
+    priority: float = 0.0,
+) -> dict:
     """As a trainer does: write ``2 * pairs`` random segments (``{prefix}0 …``) to the
     store in ``store_dir``, register them and the pairs (2i, 2i+1), each needing ``k``
-    judgements, through ``api`` (a :class:`server.client.ApiClient` with an admin token).
-    Returns the segments by id."""
+    judgements, at ``priority``, through ``api`` (a :class:`server.client.ApiClient` with an
+    admin token). Returns the segments by id."""
     import numpy as np
 
     from server.store import SegmentStore
@@ -335,6 +344,7 @@ def store_pairs(api, store_dir: Path, *, pairs: int, k: int, seed: int, prefix: 
                 "segment_a": f"{prefix}{2 * i}",
                 "segment_b": f"{prefix}{2 * i + 1}",
                 "required_judgements": k,
+                "priority": priority,
             }
             for i in range(pairs)
         ]

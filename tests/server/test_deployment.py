@@ -3,12 +3,16 @@ two ``fapl serve`` processes and two ``fapl worker`` processes on one PostgreSQL
 one segment store and one runs directory, with synthetic raters labelling through both
 services at once.
 
-One queued job is claimed by exactly one worker; killed with ``kill -9`` mid-training, its
-job is taken over by the other worker once the lease runs out (never while the first still
-held it), resumed from its checkpoint and finished: the audit log shows one claim, one
-takeover and one ``done``, and no attempt ever overlapped another. Meanwhile the raters on
-both services judge every pair K times, each judgement stored once. (That the resumed run
-is bit-exact is test_worker's; this test is about who runs what, where.)
+One queued FAPL job labelled by the service's raters (``rater`` "service") is claimed by
+exactly one worker; killed with ``kill -9`` while its preference round is out, its job is
+taken over by the other worker (which reaches the other service) once the lease runs out
+(never while the first still held it), resumed from its checkpoint and finished: the audit
+log shows one claim, one takeover and one ``done``, and no attempt ever overlapped another.
+Meanwhile the raters on both services judge every pair K times -- the operator's and the
+job's -- each judgement stored once; the trainer used every judgement of its run once, in id
+order, none skipped, across the two workers and the two services; each label is the raters'
+deterministic answer; nothing is left open. (That the resumed run is bit-exact is
+test_worker's; this test is about who runs what, where.)
 """
 
 from __future__ import annotations
@@ -21,8 +25,10 @@ import time
 from collections import Counter
 from datetime import datetime
 
+import httpx
 import pytest
 from conftest import REPO, Lines, store_pairs
+from loop_checks import TINY_FAPL, check_labels_are_the_answers, finished_state
 from sqlalchemy import select
 
 from server.client import ApiClient
@@ -31,22 +37,21 @@ from server.db.models import Assignment
 
 pytestmark = pytest.mark.postgres
 
-PAIRS, K = 20, 2
-# A tiny training run (test_worker's, shorter): the test is about who runs it, not how well.
+PAIRS, K, LABELS = 20, 2, 8
+# A tiny FAPL run through the service (test_service_loop's, without demonstrations, its two
+# rounds of 4 pairs from the end of one episode of exploration): the test is about who runs
+# it, not how well.
 JOB = {
-    "humans": 2,
-    "episodes": 2,
-    "num_envs": 2,
+    **TINY_FAPL,
+    "episodes": 4,
     "demos": 0,
-    "learning_starts": 0,
-    "buffer_capacity": 5_000,
-    "batch_size": 32,
-    "updates_per_step": 0.25,
-    "eval_every": 0,
+    "exploration_episodes": 1,
+    "temporary_episodes": 0,
+    "round_every": 10,  # the second round soon after the first closes
+    "end_wait": 60,
     "progress_every": 0.5,
-    "tensorboard": False,
-    "sac": {"hidden_sizes": [32, 32]},
 }
+assert JOB["labels"] == LABELS
 
 
 def start(*args: str) -> subprocess.Popen:
@@ -70,8 +75,11 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
         api_a, api_b = ApiClient(a.base_url, a.admin_token), ApiClient(b.base_url, b.admin_token)
         procs: list[subprocess.Popen] = []
         try:
-            store_pairs(api_a, tmp_path / "store", pairs=PAIRS, k=K, seed=5, prefix="d")
-            job = api_b.create_job("sac", JOB)  # an operator launches through the other one
+            # (below the job's pairs, which the raters see first: the trainer waits for them)
+            store_pairs(
+                api_a, tmp_path / "store", pairs=PAIRS, k=K, seed=5, prefix="d", priority=-1
+            )
+            job = api_b.create_job("fapl", JOB)  # an operator launches through the other one
 
             tokens = {}
             for name, srv in (("a", a), ("b", b)):
@@ -82,7 +90,7 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
                 proc = start(
                     "worker", "--url", srv.base_url, "--token-file", str(token),
                     "--runs-dir", str(runs), "--name", name, "--lease", "5", "--heartbeat", "1",
-                    "--poll", "0.3",
+                    "--poll", "0.3", "--store", str(tmp_path / "store"),
                 )  # fmt: skip
                 procs.append(proc)
                 workers[name] = Lines(proc)
@@ -98,25 +106,34 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             assert f"job {job.id}" not in workers[other].text()
             assert api_b.get_job(job.id).worker == first  # both services see the same owner
 
-            # Raters on both services label while the job changes hands.
+            # Raters on both services label while the job changes hands: with K = 2 each
+            # judges every pair, the operator's and then the job's, and stops after the last.
             raters = []
             for name, srv in (("a", a), ("b", b)):
                 proc = start(
                     "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
-                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "50",
-                    "--poll", "0.2", "--idle-exit", "3",
+                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "300",
+                    "--poll", "0.2", "--labels", str(PAIRS + LABELS),
                 )  # fmt: skip
                 procs.append(proc)
                 raters.append(proc)
 
-            # kill -9 the worker that runs it: its child stops (a checkpoint if it was
-            # training); nobody takes the job over while its lease lasts, then the other
-            # worker does, and its child trains once the first child is gone.
+            # kill -9 the worker that runs it once its second round is out (the first one
+            # closed: its judgements were polled through this worker's service, and the
+            # second's pairs are being judged through both): its child stops with a
+            # checkpoint; nobody takes the job over while its lease lasts, then the other
+            # worker does, and its child resumes the round from the checkpoint's cursor,
+            # polling the other service, once the first child is gone.
+            deadline = time.monotonic() + 120
+            while sum((queries := api_a.run_status(job.id).queries).values()) < LABELS:
+                assert time.monotonic() < deadline, workers[first].text()
+                time.sleep(0.1)
+            assert queries["open"], f"the round closed already: {queries}"
             killed = procs[["w1", "w2"].index(first)]
             killed.send_signal(signal.SIGKILL)
             killed.wait(timeout=10)
             lease_end = api_b.get_job(job.id).lease_expires_at  # no heartbeat renews it now
-            workers[other].wait_for(f"job {job.id} (sac, attempt 2)", 60)
+            workers[other].wait_for(f"job {job.id} (fapl, attempt 2)", 60)
             deadline = time.monotonic() + 180
             while (done := api_b.get_job(job.id)).status != "done":
                 assert done.status == "running" and time.monotonic() < deadline, done
@@ -130,9 +147,18 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
                 assert proc.returncode == 0, out
                 acknowledged += int(re.search(r"stored (\d+) judgements", out).group(1))
             rows, _ = api_b.judgements(limit=1000)
-            assert acknowledged == len(rows) == PAIRS * K
+            assert acknowledged == len(rows) == (PAIRS + LABELS) * K
             assert len({(r["query_id"], r["rater_id"]) for r in rows}) == len(rows)
             assert set(Counter(r["query_id"] for r in rows).values()) == {K}
+
+            # The trainer used each of its run's judgements once, in id order, none skipped,
+            # across both workers and both services; each label is the raters' answer;
+            # nothing is left open (read through the service the first worker used).
+            headers = {"Authorization": f"Bearer {a.admin_token}"}
+            with httpx.Client(base_url=a.base_url, headers=headers, timeout=30) as c:
+                state = finished_state(c, job.id, runs / f"job-{job.id}")
+                assert state["labels_used"] == len(state["labelled"]) == LABELS
+                check_labels_are_the_answers(c, state, tmp_path / "store")
 
             # The job's history: created, claimed by one, taken over by the other after the
             # lease ran out (not before), done by the second attempt. One runner at a time.
@@ -157,6 +183,8 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             turns = re.findall(r"training process (\d+) (holds|releases) ", log)
             assert [what for _, what in turns] == ["holds", "releases"] * 2, log
             assert turns[0][0] == turns[1][0] != turns[2][0] == turns[3][0], turns
+            before, after = log.split("resumed", 1)
+            assert "round 1: 4/8 labels" in before and "round 2: 8/8 labels" in after, log
         finally:
             for client in (api_a, api_b):
                 client.close()
