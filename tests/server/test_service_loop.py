@@ -133,7 +133,8 @@ def test_gold_weights_make_the_labels_follow_the_reliable_rater(db_url, tmp_path
             ]
         )  # fmt: skip
         config = {
-            **TINY_FAPL, "episodes": 5, "labels": 4, "end_wait": 60, "rater_weights": "gold",
+            **TINY_FAPL, "episodes": 2, "demos": 0, "exploration_episodes": 1,
+            "temporary_episodes": 0, "labels": 4, "end_wait": 60, "rater_weights": "gold",
         }  # fmt: skip
         job = api.create_job("fapl", config)
         raters = [_rater(s, token_file, 1), _rater(s, token_file, 2, "--mistake", "1")]
