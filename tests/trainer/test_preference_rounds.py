@@ -1,12 +1,14 @@
 """When a preference round with people in the loop (rater "service") closes: every pair
 has its K judgements, or ``round_timeout`` passed with ``round_min_labels`` pairs answered
 (the pairs short of K are withdrawn); below that it keeps waiting; the pairs still out when
-the run ends are withdrawn; and the policy trains on while a round is out.
+the run ends are withdrawn; and the policy trains on while a round is out. How a closed
+round labels its pairs: the plain mean, or (``rater_weights="gold"``) the mean weighted by
+the raters' gold reliability.
 
 No service: :class:`ScriptedSource` implements what the loop uses of
 :class:`trainer.preference.service.ServiceSource` (publish, request with priorities, poll,
-withdraw, state) and answers as each test scripts it; the loop's clock is a fake one that
-only the test moves."""
+withdraw, reliability, state) and answers as each test scripts it; the loop's clock is a
+fake one that only the test moves."""
 
 from __future__ import annotations
 
@@ -33,7 +35,8 @@ SERVICE = dict(rater="service", service_url="http://fake", service_run=7, servic
 class ScriptedSource:
     """A judgement source as the loop sees the service's (module docstring): it records
     what the loop asks (``requested``, ``withdrawn``, ``published``) and hands out the
-    judgements the test gives with :meth:`judge`, at the next :meth:`poll`.
+    judgements the test gives with :meth:`judge`, at the next :meth:`poll`, and the raters'
+    reliability ``gold`` (rater -> weight) at :meth:`reliability`, or fails while ``down``.
     ``on_poll(source)``: called at every poll before answering (a script)."""
 
     def __init__(self, on_poll: Callable[[ScriptedSource], None] | None = None) -> None:
@@ -44,6 +47,9 @@ class ScriptedSource:
         self.asked_segments: set[str] = set()
         self.polls = 0
         self.on_poll = on_poll
+        self.gold: dict[str, float] = {}
+        self.down = False
+        self.reliability_asked = 0
         self._ready: list[Judgement] = []
         self._next_id = 1
 
@@ -56,11 +62,14 @@ class ScriptedSource:
         self.asked_segments.update(s for p in pairs for s in (p.segment_a, p.segment_b))
         self.priorities.append(list(priorities or ()))
 
-    def judge(self, key: str, times: int = 1, preference: float = 1.0) -> None:
-        """``times`` more raters judge pair ``key`` (seen at the next poll)."""
+    def judge(
+        self, key: str, times: int = 1, preference: float = 1.0, rater: str | None = None
+    ) -> None:
+        """``times`` more raters (new ones, or ``rater``) judge pair ``key`` (seen at the
+        next poll)."""
         for _ in range(times):
-            rater = f"r{self._next_id}"
-            self._ready.append(Judgement(self._next_id, key, rater, preference))
+            who = rater or f"r{self._next_id}"
+            self._ready.append(Judgement(self._next_id, key, who, preference))
             self._next_id += 1
 
     def poll(self) -> list[Judgement]:
@@ -73,6 +82,14 @@ class ScriptedSource:
     def withdraw(self, keys: Sequence[str]) -> int:
         self.withdrawn.append(list(keys))
         return len(keys)
+
+    def reliability(self) -> dict[str, float]:
+        from server.client import ApiUnreachable
+
+        self.reliability_asked += 1
+        if self.down:
+            raise ApiUnreachable("GET /gold-agreement: connection refused")
+        return dict(self.gold)
 
     def state_dict(self) -> dict[str, Any]:
         return {"next_id": self._next_id}
@@ -294,3 +311,65 @@ def test_the_policy_trains_on_while_a_round_is_out(monkeypatch, tmp_path, one_th
     assert updates_closed - updates_asked >= 10, seen  # and SAC updated meanwhile
     assert source.withdrawn == [source.requested[2]]  # the run's end: the third round's
     assert source.asked_segments <= set(source.published)  # in the store before asked
+
+
+def _labels(reward: PreferenceReward) -> dict[str, float]:
+    return {key: reward.prefs[i] for key, i in reward.labelled.items()}
+
+
+def test_a_round_labels_each_pair_with_the_plain_mean_by_default(monkeypatch, tmp_path, clock):
+    source = ScriptedSource()
+    reward = round_reward(monkeypatch, tmp_path, source)
+    bufs, keys = ask(reward, source)
+    for key in keys:
+        source.judge(key, rater="good", preference=1.0)
+        source.judge(key, rater="bad", preference=0.0)
+    assert reward.collect(bufs, 110, 2.0) is not None
+    assert reward.prefs == [0.5] * 4 and reward.weights is None
+    assert source.reliability_asked == 0  # the gold agreement is never asked for
+
+
+def test_gold_weights_make_the_labels_follow_the_reliable_rater(monkeypatch, tmp_path, clock):
+    """rater_weights "gold": a closed round labels every pair so far with the mean weighted
+    by the reliability the source reports then (a rater it does not know weighs NO_GOLD =
+    0.5); a late judgement is weighted alike; the weights are in the checkpointed state."""
+    source = ScriptedSource()
+    source.gold = {"good": 0.9, "bad": 0.1}
+    reward = round_reward(monkeypatch, tmp_path, source, rater_weights="gold")
+    bufs, keys = ask(reward, source)
+    for key in keys[:3]:
+        source.judge(key, rater="good", preference=1.0)
+        source.judge(key, rater="bad", preference=0.0)
+    source.judge(keys[3], rater="new", preference=0.0)  # answered once, short of K
+    clock.advance(60.0)  # timed out with 4 pairs answered: it closes ...
+    source.down = True  # ... once the weights can be read: until then it waits
+    assert reward.collect(bufs, 110, 2.0) is None and reward.waiting and reward.service_error
+    source.down = False
+    assert reward.collect(bufs, 120, 3.0) is not None and not reward.waiting
+    assert reward.weights == {"good": 0.9, "bad": 0.1} and source.withdrawn == [keys[3:]]
+    assert _labels(reward) == pytest.approx({**dict.fromkeys(keys[:3], 0.9), keys[3]: 0.0})
+    # a judgement of the withdrawn pair given before the withdrawal arrives late
+    source.judge(keys[3], rater="bad", preference=1.0)
+    reward.collect(bufs, 130, 4.0)
+    assert _labels(reward)[keys[3]] == pytest.approx(0.1 / (0.5 + 0.1))
+    # the next round: the reliability learnt meanwhile weights every label anew
+    bufs, later = ask(reward, source)
+    source.gold = {"good": 0.2, "bad": 0.8}
+    for key in later:
+        source.judge(key, rater="good", preference=0.0)
+        source.judge(key, rater="bad", preference=1.0)
+    assert reward.collect(bufs, 140, 5.0) is not None
+    assert _labels(reward) == pytest.approx(
+        {**dict.fromkeys(keys[:3], 0.2), keys[3]: 0.8 / 1.3, **dict.fromkeys(later, 0.8)}
+    )
+    # resumed from its state, it weighs a late judgement as the uninterrupted one does
+    again = ScriptedSource()
+    resumed = round_reward(monkeypatch, tmp_path, again, rater_weights="gold")
+    resumed.load_state_dict(reward.state_dict())
+    assert resumed.weights == reward.weights and resumed.prefs == reward.prefs
+    for src, r in ((source, reward), (again, resumed)):
+        src._next_id = 100
+        src.judge(keys[3], rater="good", preference=1.0)
+        r.collect(bufs, 150, 6.0)
+    assert resumed.prefs == reward.prefs
+    assert _labels(resumed)[keys[3]] == pytest.approx((0.8 + 0.2) / 1.5)
