@@ -1,7 +1,8 @@
 """The service as a judgement source (trainer.preference.service.ServiceSource), on a real
 service and both databases: segments published to the store and registered, pairs
 requested with priorities, judged by synthetic raters through the API, polled back by pair
-key in id order, resumed from state_dict without a miss or a repeat, withdrawn."""
+key in id order, resumed from state_dict without a miss or a repeat, withdrawn; the raters'
+gold reliability read as of the cursor."""
 
 from __future__ import annotations
 
@@ -112,3 +113,37 @@ def test_bad_uses_are_refused(service):
         ServiceSource(api, 1).publish([object()])
     with pytest.raises(ValueError, match="priorities"):
         ServiceSource(api, 1).request([Pair("x", "a", "b")], priorities=[1.0, 2.0])
+
+
+def test_reliability_is_the_gold_agreement_as_of_the_cursor(service):
+    """The raters' weights come from the service's gold pairs (of any run), counted up to
+    the source's cursor only: a gold judgement after it waits until the cursor passes it,
+    so a source resumed at a cursor reads the weights the uninterrupted one read there."""
+    from trainer.preference.aggregate import reliability
+
+    s, api, store = service
+    run = api.create_job("sac", {}).id
+    source = ServiceSource(api, run, store=store, raters_per_pair=1)
+    rng = np.random.default_rng(1)
+    segs = [random_segment(rng, length=10, n_humans=2, episode=i) for i in range(4)]
+    source.publish(segs)
+    ids = [x.segment_id for x in segs]
+    (rater,) = raters(s, api, 1, "g")
+    source.request([Pair("p0", ids[0], ids[1])])
+    assert rate_loop(rater) == 1 and [j.pair for j in source.poll()] == ["p0"]
+    assert source.reliability() == {}  # no gold judgement yet
+
+    # an operator's gold pair whose answer the rater gets wrong (or ties)
+    ra, rb = (step_scores([r.rater_view() for r in x.records]).sum() for x in segs[2:])
+    truth = 1.0 if ra > rb else 0.0 if ra < rb else 0.5
+    gold = 0.0 if truth > 0.5 else 1.0
+    api.register_queries(
+        [{"segment_a": ids[2], "segment_b": ids[3], "is_gold": True, "gold_preference": gold}]
+    )
+    assert rate_loop(rater) == 1  # the gold pair, after the cursor: not counted yet
+    assert source.reliability() == {}
+    source.request([Pair("p1", ids[0], ids[2])])
+    assert rate_loop(rater) == 1 and [j.pair for j in source.poll()] == ["p1"]
+    (me,) = [r.id for r in api.list_raters() if r.name == "g0"]
+    assert source.reliability() == {str(me): reliability(1, abs(truth - gold))}
+    assert source.reliability()[str(me)] < 0.5
