@@ -37,21 +37,22 @@ from server.db.models import Assignment
 
 pytestmark = pytest.mark.postgres
 
-PAIRS, K, LABELS = 20, 2, 8
-# A tiny FAPL run through the service (test_service_loop's, without demonstrations, its two
-# rounds of 4 pairs from the end of one episode of exploration): the test is about who runs
+PAIRS, K, LABELS = 20, 2, 4
+# A tiny FAPL run through the service (test_service_loop's, without demonstrations, two
+# rounds of 2 pairs from the end of one episode of exploration): the test is about who runs
 # it, not how well.
 JOB = {
     **TINY_FAPL,
-    "episodes": 4,
+    "episodes": 6,
     "demos": 0,
     "exploration_episodes": 1,
     "temporary_episodes": 0,
     "round_every": 10,  # the second round soon after the first closes
     "end_wait": 60,
     "progress_every": 0.5,
+    "labels": LABELS,
+    "labels_per_round": 2,
 }
-assert JOB["labels"] == LABELS
 
 
 def start(*args: str) -> subprocess.Popen:
@@ -85,7 +86,19 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             for name, srv in (("a", a), ("b", b)):
                 tokens[name] = tmp_path / f"token-{name}"
                 tokens[name].write_text(srv.admin_token)
-            workers = {}
+            # Raters on both services label from the start, and on while the job changes
+            # hands: with K = 2 each judges every pair, the job's first (the trainer waits for
+            # them) and the operator's, and stops after the last.
+            raters = []
+            for name, srv in (("a", a), ("b", b)):
+                proc = start(
+                    "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
+                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "300",
+                    "--poll", "0.2", "--labels", str(PAIRS + LABELS),
+                )  # fmt: skip
+                procs.append(proc)
+                raters.append(proc)
+            workers, worker_procs = {}, {}
             for name, srv, token in (("w1", a, tokens["a"]), ("w2", b, tokens["b"])):
                 proc = start(
                     "worker", "--url", srv.base_url, "--token-file", str(token),
@@ -93,6 +106,7 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
                     "--poll", "0.3", "--store", str(tmp_path / "store"),
                 )  # fmt: skip
                 procs.append(proc)
+                worker_procs[name] = proc
                 workers[name] = Lines(proc)
             # Exactly one worker claims the job; the other keeps polling, claiming nothing.
             deadline = time.monotonic() + 60
@@ -106,18 +120,6 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             assert f"job {job.id}" not in workers[other].text()
             assert api_b.get_job(job.id).worker == first  # both services see the same owner
 
-            # Raters on both services label while the job changes hands: with K = 2 each
-            # judges every pair, the operator's and then the job's, and stops after the last.
-            raters = []
-            for name, srv in (("a", a), ("b", b)):
-                proc = start(
-                    "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
-                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "300",
-                    "--poll", "0.2", "--labels", str(PAIRS + LABELS),
-                )  # fmt: skip
-                procs.append(proc)
-                raters.append(proc)
-
             # kill -9 the worker that runs it once its second round is out (the first one
             # closed: its judgements were polled through this worker's service, and the
             # second's pairs are being judged through both): its child stops with a
@@ -129,7 +131,7 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
                 assert time.monotonic() < deadline, workers[first].text()
                 time.sleep(0.1)
             assert queries["open"], f"the round closed already: {queries}"
-            killed = procs[["w1", "w2"].index(first)]
+            killed = worker_procs[first]
             killed.send_signal(signal.SIGKILL)
             killed.wait(timeout=10)
             lease_end = api_b.get_job(job.id).lease_expires_at  # no heartbeat renews it now
@@ -184,7 +186,7 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             assert [what for _, what in turns] == ["holds", "releases"] * 2, log
             assert turns[0][0] == turns[1][0] != turns[2][0] == turns[3][0], turns
             before, after = log.split("resumed", 1)
-            assert "round 1: 4/8 labels" in before and "round 2: 8/8 labels" in after, log
+            assert "round 1: 2/4 labels" in before and "round 2: 4/4 labels" in after, log
         finally:
             for client in (api_a, api_b):
                 client.close()
