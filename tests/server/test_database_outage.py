@@ -23,8 +23,8 @@ from collections import Counter
 
 import httpx
 from conftest import REPO, Lines, store_pairs
+from loop_checks import TINY_FAPL
 from sqlalchemy import select
-from test_service_loop import TINY_FAPL
 from test_worker import TINY
 
 from server.client import ApiClient
