@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import REPO
-from test_service_loop import TINY_FAPL, _run_judgements
+from loop_checks import TINY_FAPL, run_judgements
 from test_worker import V, wait_for, worker
 
 from fapl.process import default_sigint
@@ -86,7 +86,7 @@ def test_a_trainer_killed_mid_round_resumes_into_the_uninterrupted_run(service, 
             if (
                 len(asked) == 2
                 and "checkpoint:" in asked[1]
-                and len(_run_judgements(c, killed["id"])) > 8
+                and len(run_judgements(c, killed["id"])) > 8
             ):
                 break
             assert time.monotonic() < deadline and first.poll() is None, log
@@ -125,7 +125,7 @@ def test_a_trainer_killed_mid_round_resumes_into_the_uninterrupted_run(service, 
 
     # every judgement the resumed run used is the service's, once, in id order, none
     # skipped up to its cursor (every round closed complete: that is all of them)
-    stored = _run_judgements(c, killed["id"])
+    stored = run_judgements(c, killed["id"])
     ids = [j["id"] for j in ra["judgements"]]
     assert ids == sorted(set(ids)) and len(ids) == 16
     cursor = ra["source"]["cursor"]
