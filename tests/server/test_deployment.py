@@ -4,14 +4,14 @@ one segment store and one runs directory, with synthetic raters labelling throug
 services at once.
 
 One queued FAPL job labelled by the service's raters (``rater`` "service") is claimed by
-exactly one worker; killed with ``kill -9`` while its preference round is out, its job is
-taken over by the other worker (which reaches the other service) once the lease runs out
-(never while the first still held it), resumed from its checkpoint and finished: the audit
-log shows one claim, one takeover and one ``done``, and no attempt ever overlapped another.
-Meanwhile the raters on both services judge every pair K times -- the operator's and the
-job's -- each judgement stored once; the trainer used every judgement of its run once, in id
-order, none skipped, across the two workers and the two services; each label is the raters'
-deterministic answer; nothing is left open. (That the resumed run is bit-exact is
+exactly one worker; killed with ``kill -9`` while its second preference round is out (the
+first closed), its job is taken over by the other worker (which reaches the other service)
+once the lease runs out (never while the first still held it), resumed from its checkpoint
+and finished: the audit log shows one claim, one takeover and one ``done``, and no attempt
+ever overlapped another. Meanwhile the raters on both services judge every pair K times
+-- the operator's and the job's -- each judgement stored once; the trainer used every
+judgement of its run once, in id order, none skipped, across the two workers and the two
+services; each label is the raters' deterministic answer; nothing is left open. (That the resumed run is bit-exact is
 test_worker's; this test is about who runs what, where.)
 """
 
