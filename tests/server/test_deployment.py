@@ -86,18 +86,6 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             for name, srv in (("a", a), ("b", b)):
                 tokens[name] = tmp_path / f"token-{name}"
                 tokens[name].write_text(srv.admin_token)
-            # Raters on both services label from the start, and on while the job changes
-            # hands: with K = 2 each judges every pair, the job's first (the trainer waits for
-            # them) and the operator's, and stops after the last.
-            raters = []
-            for name, srv in (("a", a), ("b", b)):
-                proc = start(
-                    "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
-                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "300",
-                    "--poll", "0.2", "--labels", str(PAIRS + LABELS),
-                )  # fmt: skip
-                procs.append(proc)
-                raters.append(proc)
             workers, worker_procs = {}, {}
             for name, srv, token in (("w1", a, tokens["a"]), ("w2", b, tokens["b"])):
                 proc = start(
@@ -119,6 +107,19 @@ def test_two_services_and_two_workers_on_one_postgresql(postgres_schema, tmp_pat
             workers[first].wait_for("holds", 90)  # its child has the job directory
             assert f"job {job.id}" not in workers[other].text()
             assert api_b.get_job(job.id).worker == first  # both services see the same owner
+
+            # Raters on both services label while the job changes hands: with K = 2 each
+            # judges every pair, the job's first (the trainer waits for them) and the
+            # operator's, and stops after the last.
+            raters = []
+            for name, srv in (("a", a), ("b", b)):
+                proc = start(
+                    "rate", "--url", srv.base_url, "--token-file", str(tokens[name]),
+                    "--synthetic", "1", "--seed", str(ord(name)), "--think-ms", "300",
+                    "--poll", "0.2", "--labels", str(PAIRS + LABELS),
+                )  # fmt: skip
+                procs.append(proc)
+                raters.append(proc)
 
             # kill -9 the worker that runs it once its second round is out (the first one
             # closed: its judgements were polled through this worker's service, and the
