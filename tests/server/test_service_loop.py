@@ -28,6 +28,7 @@ from test_worker import V, wait_for, worker
 from fapl.process import default_sigint
 
 
+@pytest.mark.slow  # the default suite has it as test_deployment (two services, PostgreSQL)
 @pytest.mark.parametrize(
     "db_url", [pytest.param("postgresql", marks=pytest.mark.postgres)], indirect=True
 )  # SQLite: test_make_run's --synthetic run labels a demo FAPL job through the service

@@ -56,6 +56,9 @@ def _same(a, b, where=""):
         assert a == b, where
 
 
+# SQLite only: the resume does not depend on the database; PostgreSQL's takeover of a FAPL
+# job mid-round (procrastinate's queue) is test_deployment's
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
 def test_a_trainer_killed_mid_round_resumes_into_the_uninterrupted_run(service, tmp_path):
     s, c, token_file = service
     killed = c.post(f"{V}/jobs", json={"kind": "fapl", "config": CONFIG}).json()

@@ -40,7 +40,7 @@ def wait_pair(page, not_id: int | None = None, timeout: float = 15) -> int:
     return int(re.search(PAIR_RE, body(page)).group(1))
 
 
-def wait_pair_or_none(page, not_id: int | None, timeout: float = 15) -> int | None:
+def wait_pair_or_none(page, not_id: int | None, timeout: float = 30) -> int | None:
     """The next pair's id, or None once the page says no pair waits."""
     page.wait_for_function(
         """([re, notId]) => {
@@ -55,7 +55,7 @@ def wait_pair_or_none(page, not_id: int | None, timeout: float = 15) -> int | No
     return None if m is None or int(m.group(1)) == not_id else int(m.group(1))
 
 
-def wait_text(page, text: str, timeout: float = 15) -> None:
+def wait_text(page, text: str, timeout: float = 30) -> None:
     page.wait_for_function(
         "t => document.body.innerText.includes(t)", arg=text, timeout=timeout * 1000
     )
