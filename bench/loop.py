@@ -30,8 +30,8 @@ deviations over seeds; ``labels_used`` shows both used the same labels.
 Budgets: ``--budget small`` (the default: ``bench/feedback.py``'s part-2 FAPL run at
 small -- 50 demonstrations, 16 episodes of curious exploration, 1,500 labels in rounds of
 250, a 64-wide SAC -- with 50 more episodes, so the service run's later rounds, which
-wait for the raters, also fit; 3 seeds, 100 test cases; about 15-20 minutes on the 2-core
-dev machine); ``--budget quick`` (a smoke run of a few minutes, one seed, which learns
+wait for the raters, also fit; 2 seeds, 100 test cases; about 17 minutes on the idle 2-core
+dev machine, about 8 1/2 per seed: ``--seeds 0,1,2`` for three); ``--budget quick`` (a smoke run of a few minutes, one seed, which learns
 nothing). The CPU is named in the JSON; the machine is shared, so read the two runs' rates
 as a ratio measured in the same run.
 """
@@ -63,7 +63,7 @@ BUDGETS = {
         updates_per_step=0.25,
     ),
 }  # fmt: skip
-SEEDS = {"small": "0,1,2", "quick": "0"}
+SEEDS = {"small": "0,1", "quick": "0"}
 DEFAULT_PG = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 
 
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget", choices=sorted(BUDGETS), default="small")
     p.add_argument("--db-url", default=os.environ.get("FAPL_TEST_POSTGRES_URL", DEFAULT_PG))
     p.add_argument("--raters", type=int, default=5, help="synthetic rater processes (5)")
-    p.add_argument("--seeds", help="comma-separated seeds (small: 0,1,2; quick: 0)")
+    p.add_argument("--seeds", help="comma-separated seeds (small: 0,1; quick: 0)")
     args = p.parse_args(argv)
     seeds = [int(x) for x in (args.seeds or SEEDS[args.budget]).split(",")]
     from fapl.machine import cpu_info
@@ -223,8 +223,14 @@ def main(argv: list[str] | None = None) -> int:
                 run(seed)
     finally:
         if raters is not None and raters.poll() is None:
-            raters.send_signal(signal.SIGINT)
-            raters.wait(timeout=30)
+            # SIGTERM: fapl rate takes it as Ctrl-C, and a background job ignores SIGINT
+            raters.send_signal(signal.SIGTERM)
+            try:
+                raters.wait(timeout=30)
+            except subprocess.TimeoutExpired:  # the report matters more than a clean exit
+                log("the raters did not stop within 30 s of SIGTERM: killed")
+                raters.kill()
+                raters.wait()
         raters_log.close()
         if served is not None:
             served.stop()
