@@ -39,6 +39,7 @@ as a ratio measured in the same run.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import os
@@ -71,6 +72,7 @@ def log(msg: str) -> None:
     print(f"[bench/loop] {msg}", file=sys.stderr, flush=True)
 
 
+@functools.cache  # loaded once: _config asks for bench/feedback.py for every run
 def _bench_module(name: str):
     """bench/<name>.py as a module (its file name may shadow a package: bench/server.py)."""
     spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO / "bench" / f"{name}.py")
